@@ -1,0 +1,4 @@
+#!/usr/bin/env bash
+# Set-up command 1: install and run the main job on the embedded default.
+source "$(dirname "$0")/env.sh"
+python -m cast_jax.demo "$@"
