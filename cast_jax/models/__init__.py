@@ -1,0 +1,1 @@
+"""Flax models: SigLIP, Gemma, PaliGemma (and, later, the diffusion atomic policy)."""

@@ -1,0 +1,230 @@
+"""Gemma decoder (big_vision parameter layout), with layers under `nn.scan` and an explicit KV cache.
+
+Parameter tree (scanned layers stacked on a leading depth axis L; N query heads, K kv heads, H head dim,
+D width, F mlp dim, V vocabulary rows)::
+
+    embedder/input_embedding                 [V, D]
+    layers/pre_attention_norm/scale          [L, D]
+    layers/attn/q_einsum/w                   [L, N, D, H]      (K < N)
+    layers/attn/kv_einsum/w                  [L, 2, K, D, H]   (K < N)
+    layers/attn/qkv_einsum/w                 [L, 3, N, D, H]   (K == N)
+    layers/attn/attn_vec_einsum/w            [L, N, H, D]
+    layers/pre_ffw_norm/scale                [L, D]
+    layers/mlp/gating_einsum                 [L, 2, D, F]      (slot 0 gate, slot 1 up)
+    layers/mlp/linear                        [L, F, D]
+    final_norm/scale                         [D]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cast_jax.models import attention
+from cast_jax.models.common import REMAT_POLICIES
+
+KVCache = tuple[jax.Array, jax.Array]  # (k, v), each [L, B, S, K, H]
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    width: int = 2048
+    depth: int = 18
+    mlp_dim: int = 16_384
+    num_heads: int = 8
+    num_kv_heads: int = 1
+    head_dim: int = 256
+    rope_base: float = 10_000.0
+    norm_eps: float = 1e-6
+
+    def __post_init__(self):
+        if not 1 <= self.num_kv_heads <= self.num_heads or self.num_heads % self.num_kv_heads:
+            raise ValueError(
+                f"num_kv_heads={self.num_kv_heads} must divide num_heads={self.num_heads} (1 <= K <= N)"
+            )
+        if self.head_dim % 2:
+            raise ValueError(f"head_dim must be even for rotary embeddings, got {self.head_dim}")
+
+
+def _init(in_axis, out_axis, batch_axis=()):
+    return nn.initializers.variance_scaling(1.0, "fan_in", "truncated_normal", in_axis, out_axis, batch_axis)
+
+
+class RMSNorm(nn.Module):
+    eps: float = 1e-6
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        scale = self.param("scale", nn.initializers.zeros_init(), (x.shape[-1],), self.param_dtype)
+        x32 = x.astype(jnp.float32)
+        normed = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + self.eps)
+        return (normed * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+
+
+class Einsum(nn.Module):
+    """A weight `w` of a fixed shape, applied with an einsum equation (big_vision's naming)."""
+
+    shape: tuple[int, ...]
+    init: Any
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, eqn: str, x: jax.Array) -> jax.Array:
+        w = self.param("w", self.init, self.shape, self.param_dtype)
+        return jnp.einsum(eqn, x, w.astype(self.dtype))
+
+
+class Attention(nn.Module):
+    config: GemmaConfig
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self,
+        x: jax.Array,
+        positions: jax.Array,
+        mask: jax.Array,
+        cache: KVCache | None,
+        cache_index: jax.Array | int,
+    ) -> tuple[jax.Array, KVCache | None]:
+        """x [B, T, D], positions [B, T], mask [B, T, S]; cache (k, v) [B, S, K, H] written at cache_index."""
+        c = self.config
+        kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+        if c.num_kv_heads == c.num_heads:
+            qkv = Einsum((3, c.num_heads, c.width, c.head_dim), _init(2, 3, (0,)), name="qkv_einsum", **kw)
+            q, k, v = qkv("BTD,SNDH->SBTNH", x)
+        else:
+            q = Einsum((c.num_heads, c.width, c.head_dim), _init(1, 2), name="q_einsum", **kw)("BTD,NDH->BTNH", x)
+            kv = Einsum((2, c.num_kv_heads, c.width, c.head_dim), _init(2, 3, (0,)), name="kv_einsum", **kw)
+            k, v = kv("BSD,CKDH->CBSKH", x)
+        q = attention.apply_rope(q, positions, c.rope_base) * jnp.asarray(c.head_dim**-0.5, self.dtype)
+        k = attention.apply_rope(k, positions, c.rope_base)
+        if cache is not None:
+            k = jax.lax.dynamic_update_slice_in_dim(cache[0], k.astype(cache[0].dtype), cache_index, axis=1)
+            v = jax.lax.dynamic_update_slice_in_dim(cache[1], v.astype(cache[1].dtype), cache_index, axis=1)
+            cache = (k, v)
+        out = attention.dot_product_attention(q, k.astype(self.dtype), v.astype(self.dtype), mask)
+        out = Einsum((c.num_heads, c.head_dim, c.width), _init((0, 1), 2), name="attn_vec_einsum", **kw)(
+            "BTNH,NHD->BTD", out
+        )
+        return out, cache
+
+
+class FeedForward(nn.Module):
+    """GeGLU MLP with tanh-approximate gelu; `gating_einsum` slot 0 is the gate, slot 1 the up-projection."""
+
+    width: int
+    mlp_dim: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        gating = self.param("gating_einsum", _init(1, 2, (0,)), (2, self.width, self.mlp_dim), self.param_dtype)
+        linear = self.param("linear", _init(0, 1), (self.mlp_dim, self.width), self.param_dtype)
+        gate_up = jnp.einsum("BTD,CDF->CBTF", x, gating.astype(self.dtype))
+        hidden = nn.gelu(gate_up[0], approximate=True) * gate_up[1]
+        return jnp.einsum("BTF,FD->BTD", hidden, linear.astype(self.dtype))
+
+
+class Block(nn.Module):
+    """Pre-norm decoder layer; the scan carry is the residual stream, the scanned input its KV cache."""
+
+    config: GemmaConfig
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, cache, positions, mask, cache_index):
+        c = self.config
+        kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+        h = RMSNorm(c.norm_eps, self.param_dtype, name="pre_attention_norm")(x)
+        h, cache = Attention(c, name="attn", **kw)(h, positions, mask, cache, cache_index)
+        x = x + h
+        h = RMSNorm(c.norm_eps, self.param_dtype, name="pre_ffw_norm")(x)
+        x = x + FeedForward(c.width, c.mlp_dim, name="mlp", **kw)(h)
+        return x, cache
+
+
+class Embedder(nn.Module):
+    vocab_size: int
+    width: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    def setup(self):
+        self.input_embedding = self.param(
+            "input_embedding", _init(1, 0), (self.vocab_size, self.width), self.param_dtype
+        )
+
+    def encode(self, tokens: jax.Array) -> jax.Array:
+        """int [B, T] -> [B, T, D], scaled by sqrt(D) as Gemma does."""
+        x = jnp.take(self.input_embedding, tokens, axis=0).astype(self.dtype)
+        return x * jnp.sqrt(jnp.asarray(self.width, jnp.float32)).astype(self.dtype)
+
+    def decode(self, x: jax.Array) -> jax.Array:
+        """[..., D] -> [..., V] float32 logits through the tied embedding."""
+        return jnp.einsum("...D,VD->...V", x, self.input_embedding.astype(self.dtype),
+                          preferred_element_type=jnp.float32)
+
+
+class Gemma(nn.Module):
+    """The decoder: `embed` tokens, run `__call__` over embeddings, `logits` of chosen hidden states."""
+
+    config: GemmaConfig
+    vocab_size: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    remat_policy: str = "none"
+
+    def setup(self):
+        c = self.config
+        kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+        self.embedder = Embedder(self.vocab_size, c.width, **kw)
+        block = Block
+        if self.remat_policy != "none":
+            block = nn.remat(Block, prevent_cse=False, policy=REMAT_POLICIES[self.remat_policy])
+        self.layers = nn.scan(
+            block,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
+            length=c.depth,
+        )(c, **kw)
+        self.final_norm = RMSNorm(c.norm_eps, self.param_dtype)
+
+    def embed(self, tokens: jax.Array) -> jax.Array:
+        return self.embedder.encode(tokens)
+
+    def __call__(
+        self,
+        x: jax.Array,
+        positions: jax.Array,
+        mask: jax.Array,
+        cache: KVCache | None = None,
+        cache_index: jax.Array | int = 0,
+    ) -> tuple[jax.Array, KVCache | None]:
+        """Runs all layers.
+
+        Args:
+          x: [B, T, D] input embeddings (text, or image + text).
+          positions: int [B, T].
+          mask: bool [B, T, S]: S = T without a cache, S = cache length with one.
+          cache: optional (k, v), each [L, B, S, K, H]; the new keys/values are written at `cache_index`.
+
+        Returns:
+          final-normed hidden states [B, T, D] and the updated cache (None without one).
+        """
+        x, cache = self.layers(x.astype(self.dtype), cache, positions, mask, cache_index)
+        return self.final_norm(x), cache
+
+    def logits(self, hidden: jax.Array) -> jax.Array:
+        return self.embedder.decode(hidden)
+
