@@ -1,0 +1,399 @@
+"""The CAST branch schema: one RLDS episode layout for original, counterfactual and atomic data.
+
+Every stage that writes navigation episodes (the GNM builder, the synthetic world, the augmentation
+pipeline) goes through `Episode` and `write_episodes`, so the readers in this package see one layout::
+
+    steps[i]:
+      observation/image     bytes    encoded JPEG/PNG of frame i; b"" where is_observed[i] is False
+      observation/position  [2] f32  world-frame position (metres)
+      observation/yaw       f32      world-frame heading (radians)
+      is_observed           bool     True where frame i has a real camera observation
+      is_first, is_last, is_terminal bool  (RLDS conventions)
+    episode_metadata:
+      episode_id            str      unique within the dataset
+      dataset_name          str      e.g. "recon", "sim_office" (selects the waypoint spacing)
+      file_path             str      where the source trajectory came from
+      waypoint_spacing      f32      metres per step
+      branch                str      "hindsight" | "counterfactual" | "atomic"
+      instructions          [K] str  language labels of the whole episode (K may be 0)
+      source_episode_id     str      episode this one was cut from ("" for originals)
+      source_start          i32      index in the source episode of this episode's step 0
+      branch_index          i32      local index of the branch frame b (counterfactual), else -1
+      atomic_command        str      the counterfactual's / segment's atomic command, else ""
+      counterfactual_index  i32      which counterfactual of that branch frame, else -1
+
+Branches:
+  * hindsight: original frames (all observed) + a list of instructions (possibly empty).
+  * counterfactual: the original prefix up to and including the branch frame b, followed by the H
+    atomic-policy poses after b. The counterfactual is given as H+1 poses, the first being the pose at
+    b; steps after b have is_observed False and no image. One instruction.
+  * atomic: a segment of an original episode, all observed; its only instruction is the atomic label.
+
+There are no placeholder images and no zero-delta tricks: a reader decides which frames train from
+`is_observed` and `branch_index` alone (see `cast_jax.data.trajectory.train_frame_mask`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import io
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cast_jax.atomic_commands import ATOMIC_COMMANDS
+
+SCHEMA_VERSION = "1.0.0"
+
+
+class Branch(enum.IntEnum):
+    """Which kind of data an episode is; the integer is the batch's `branch_id`."""
+
+    HINDSIGHT = 0
+    COUNTERFACTUAL = 1
+    ATOMIC = 2
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+    @classmethod
+    def parse(cls, value: str | int | Branch) -> Branch:
+        if isinstance(value, str):
+            try:
+                return cls[value.upper()]
+            except KeyError:
+                raise ValueError(f"unknown branch {value!r}; expected one of {[b.label for b in cls]}") from None
+        return cls(value)
+
+
+BRANCH_NAMES: tuple[str, ...] = tuple(b.label for b in Branch)
+
+
+def episode_features():
+    """The tfds FeaturesDict of the schema above (imported lazily: writers of numpy data need no TF)."""
+    import tensorflow_datasets as tfds
+
+    step = tfds.features.FeaturesDict(
+        {
+            "observation": tfds.features.FeaturesDict(
+                {
+                    # Encoded bytes rather than tfds Image: unobserved steps hold b"", never a fake image,
+                    # and readers shuffle the bytes before decoding.
+                    "image": tfds.features.Tensor(shape=(), dtype=np.object_),
+                    "position": tfds.features.Tensor(shape=(2,), dtype=np.float32),
+                    "yaw": tfds.features.Tensor(shape=(), dtype=np.float32),
+                }
+            ),
+            "is_observed": tfds.features.Tensor(shape=(), dtype=np.bool_),
+            "is_first": tfds.features.Tensor(shape=(), dtype=np.bool_),
+            "is_last": tfds.features.Tensor(shape=(), dtype=np.bool_),
+            "is_terminal": tfds.features.Tensor(shape=(), dtype=np.bool_),
+        }
+    )
+    metadata = tfds.features.FeaturesDict(
+        {
+            "episode_id": tfds.features.Text(),
+            "dataset_name": tfds.features.Text(),
+            "file_path": tfds.features.Text(),
+            "waypoint_spacing": tfds.features.Tensor(shape=(), dtype=np.float32),
+            "branch": tfds.features.Text(),
+            "instructions": tfds.features.Sequence(tfds.features.Text()),
+            "source_episode_id": tfds.features.Text(),
+            "source_start": tfds.features.Tensor(shape=(), dtype=np.int32),
+            "branch_index": tfds.features.Tensor(shape=(), dtype=np.int32),
+            "atomic_command": tfds.features.Text(),
+            "counterfactual_index": tfds.features.Tensor(shape=(), dtype=np.int32),
+        }
+    )
+    return tfds.features.FeaturesDict({"steps": tfds.features.Dataset(step), "episode_metadata": metadata})
+
+
+def encode_image(image: np.ndarray, fmt: str = "jpeg", quality: int = 95) -> bytes:
+    """[H, W, 3] uint8 -> encoded bytes."""
+    from PIL import Image
+
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+        raise ValueError(f"expected a uint8 [H, W, 3] image, got {image.dtype} {image.shape}")
+    buf = io.BytesIO()
+    if fmt == "jpeg":
+        Image.fromarray(image).save(buf, format="JPEG", quality=quality)
+    elif fmt == "png":
+        Image.fromarray(image).save(buf, format="PNG")
+    else:
+        raise ValueError(f"unsupported image format {fmt!r} (jpeg or png)")
+    return buf.getvalue()
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Episode:
+    """One navigation episode of the CAST schema, validated on construction.
+
+    Attributes (N = number of steps):
+      images: N encoded images; b"" exactly where `observed` is False.
+      positions: [N, 2] world-frame positions (metres).
+      yaws: [N] world-frame headings (radians).
+      observed: [N] bool.
+      Other fields: see the module docstring.
+    """
+
+    episode_id: str
+    dataset_name: str
+    branch: Branch
+    images: Sequence[bytes]
+    positions: np.ndarray
+    yaws: np.ndarray
+    observed: np.ndarray
+    instructions: tuple[str, ...]
+    waypoint_spacing: float
+    file_path: str = ""
+    source_episode_id: str = ""
+    source_start: int = 0
+    branch_index: int = -1
+    atomic_command: str = ""
+    counterfactual_index: int = -1
+
+    def __post_init__(self):
+        where = f"dataset {self.dataset_name!r}, episode {self.episode_id!r}"
+        n = len(self.images)
+        positions = np.asarray(self.positions, np.float64)
+        yaws = np.asarray(self.yaws, np.float64).reshape(-1)
+        observed = np.asarray(self.observed, bool).reshape(-1)
+        object.__setattr__(self, "positions", positions)
+        object.__setattr__(self, "yaws", yaws)
+        object.__setattr__(self, "observed", observed)
+        object.__setattr__(self, "instructions", tuple(self.instructions))
+        object.__setattr__(self, "branch", Branch.parse(self.branch))
+        if n == 0:
+            raise ValueError(f"{where}: an episode needs at least one step")
+        if positions.shape != (n, 2):
+            raise ValueError(f"{where}, field position: shape {positions.shape}, expected ({n}, 2) for {n} images")
+        if yaws.shape != (n,):
+            raise ValueError(f"{where}, field yaw: {yaws.shape[0]} values for {n} images")
+        if observed.shape != (n,):
+            raise ValueError(f"{where}, field is_observed: {observed.shape[0]} values for {n} images")
+        for field, values in (("position", positions), ("yaw", yaws)):
+            bad = np.flatnonzero(~np.isfinite(values.reshape(n, -1)).all(-1))
+            if bad.size:
+                raise ValueError(f"{where}, field {field}: NaN or inf at steps {bad[:10].tolist()}")
+        for i, (img, obs) in enumerate(zip(self.images, observed, strict=True)):
+            if bool(obs) != (len(img) > 0):
+                state = "observed but has no image" if obs else "not observed but has an image"
+                raise ValueError(f"{where}, field image: step {i} is {state}")
+        if not self.waypoint_spacing > 0:
+            raise ValueError(f"{where}, field waypoint_spacing: must be > 0, got {self.waypoint_spacing}")
+        if self.atomic_command and self.atomic_command not in ATOMIC_COMMANDS:
+            raise ValueError(f"{where}, field atomic_command: {self.atomic_command!r} is not one of {ATOMIC_COMMANDS}")
+        if self.branch is Branch.COUNTERFACTUAL:
+            b = self.branch_index
+            if not 0 <= b < n or not observed[: b + 1].all() or observed[b + 1 :].any():
+                raise ValueError(f"{where}, field is_observed: a counterfactual must be observed exactly on [0, {b}]")
+            if len(self.instructions) != 1 or not self.atomic_command or self.counterfactual_index < 0:
+                raise ValueError(
+                    f"{where}: a counterfactual needs one instruction, an atomic command and a counterfactual index"
+                )
+        else:
+            if not observed.all():
+                raise ValueError(f"{where}, field is_observed: {self.branch.label} episodes are fully observed")
+            if self.branch_index != -1:
+                raise ValueError(f"{where}, field branch_index: only counterfactual episodes have a branch frame")
+        if self.branch is Branch.ATOMIC and (not self.atomic_command or self.instructions != (self.atomic_command,)):
+            raise ValueError(f"{where}: an atomic episode's only instruction is its atomic command")
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def to_example(self) -> dict[str, Any]:
+        """The nested dict that `episode_features().encode_example` takes."""
+        n = len(self)
+        steps = [
+            {
+                "observation": {
+                    "image": self.images[i],
+                    "position": self.positions[i].astype(np.float32),
+                    "yaw": np.float32(self.yaws[i]),
+                },
+                "is_observed": bool(self.observed[i]),
+                "is_first": i == 0,
+                "is_last": i == n - 1,
+                # A cut or synthetic ending is not a task's terminal state.
+                "is_terminal": False,
+            }
+            for i in range(n)
+        ]
+        metadata = {
+            "episode_id": self.episode_id,
+            "dataset_name": self.dataset_name,
+            "file_path": self.file_path,
+            "waypoint_spacing": np.float32(self.waypoint_spacing),
+            "branch": self.branch.label,
+            "instructions": list(self.instructions),
+            "source_episode_id": self.source_episode_id,
+            "source_start": np.int32(self.source_start),
+            "branch_index": np.int32(self.branch_index),
+            "atomic_command": self.atomic_command,
+            "counterfactual_index": np.int32(self.counterfactual_index),
+        }
+        return {"steps": steps, "episode_metadata": metadata}
+
+
+def hindsight_episode(
+    episode_id: str,
+    dataset_name: str,
+    images: Sequence[bytes],
+    positions: np.ndarray,
+    yaws: np.ndarray,
+    instructions: Iterable[str],
+    waypoint_spacing: float,
+    *,
+    file_path: str = "",
+    source_episode_id: str = "",
+    source_start: int = 0,
+) -> Episode:
+    """Original frames (all observed) with a (possibly empty) list of instructions."""
+    return Episode(
+        episode_id=episode_id,
+        dataset_name=dataset_name,
+        branch=Branch.HINDSIGHT,
+        images=list(images),
+        positions=positions,
+        yaws=yaws,
+        observed=np.ones(len(images), bool),
+        instructions=tuple(instructions),
+        waypoint_spacing=waypoint_spacing,
+        file_path=file_path,
+        source_episode_id=source_episode_id,
+        source_start=source_start,
+    )
+
+
+def _headings(positions: np.ndarray, start_yaw: float, min_step: float) -> np.ndarray:
+    """[M, 2] -> [M] direction of travel into each point; kept from the previous point when not moving."""
+    out = np.empty(len(positions))
+    out[0] = start_yaw
+    for i in range(1, len(positions)):
+        d = positions[i] - positions[i - 1]
+        out[i] = np.arctan2(d[1], d[0]) if np.hypot(*d) > min_step else out[i - 1]
+    return out
+
+
+def counterfactual_episode(
+    source: Episode,
+    *,
+    start: int,
+    branch_frame: int,
+    counterfactual_positions: np.ndarray,
+    instruction: str,
+    atomic_command: str,
+    counterfactual_index: int,
+    counterfactual_yaws: np.ndarray | None = None,
+    episode_id: str | None = None,
+    tolerance: float = 1e-4,
+) -> Episode:
+    """The prefix `source[start : branch_frame + 1]` followed by a counterfactual ending.
+
+    Args:
+      source: a fully observed episode (hindsight branch).
+      start, branch_frame: indices into `source`; the prefix is start..branch_frame inclusive.
+      counterfactual_positions: [H+1, 2] world-frame poses; row 0 must be the pose at `branch_frame`.
+      counterfactual_yaws: [H+1] headings; by default the direction of travel (only the heading at the
+        branch frame matters for training targets, and that one comes from the source).
+    """
+    where = f"dataset {source.dataset_name!r}, episode {source.episode_id!r}"
+    if not source.observed.all():
+        raise ValueError(f"{where}: counterfactuals branch off fully observed episodes")
+    if not 0 <= start <= branch_frame < len(source):
+        raise ValueError(f"{where}: need 0 <= start <= branch_frame < {len(source)}, got {start}, {branch_frame}")
+    cf = np.asarray(counterfactual_positions, np.float64)
+    if cf.ndim != 2 or cf.shape[0] < 2 or cf.shape[1] != 2:
+        raise ValueError(f"{where}, field counterfactual_positions: expected [H+1, 2] with H >= 1, got {cf.shape}")
+    if not np.isfinite(cf).all():
+        raise ValueError(f"{where}, field counterfactual_positions: NaN or inf")
+    gap = float(np.abs(cf[0] - source.positions[branch_frame]).max())
+    if gap > tolerance:
+        raise ValueError(
+            f"{where}, field counterfactual_positions: row 0 must be the pose at branch frame {branch_frame} "
+            f"(off by {gap:.3g} m)"
+        )
+    if counterfactual_yaws is None:
+        cf_yaws = _headings(cf, source.yaws[branch_frame], 1e-3 * source.waypoint_spacing)
+    else:
+        cf_yaws = np.asarray(counterfactual_yaws, np.float64).reshape(-1)
+    b = branch_frame - start
+    n_future = cf.shape[0] - 1
+    return Episode(
+        episode_id=episode_id or f"{source.episode_id}/cf{start}-{branch_frame}-{counterfactual_index}",
+        dataset_name=source.dataset_name,
+        branch=Branch.COUNTERFACTUAL,
+        images=[*source.images[start : branch_frame + 1], *([b""] * n_future)],
+        positions=np.concatenate([source.positions[start : branch_frame + 1], cf[1:]]),
+        yaws=np.concatenate([source.yaws[start : branch_frame + 1], cf_yaws[1:]]),
+        observed=np.arange(b + 1 + n_future) <= b,
+        instructions=(instruction,),
+        waypoint_spacing=source.waypoint_spacing,
+        file_path=source.file_path,
+        source_episode_id=source.episode_id,
+        source_start=source.source_start + start,
+        branch_index=b,
+        atomic_command=atomic_command,
+        counterfactual_index=counterfactual_index,
+    )
+
+
+def atomic_episode(source: Episode, *, start: int, end: int, command: str, episode_id: str | None = None) -> Episode:
+    """Frames `source[start : end + 1]` (end inclusive) labeled with their atomic command."""
+    where = f"dataset {source.dataset_name!r}, episode {source.episode_id!r}"
+    if not 0 <= start <= end < len(source):
+        raise ValueError(f"{where}: need 0 <= start <= end < {len(source)}, got {start}, {end}")
+    sl = slice(start, end + 1)
+    return Episode(
+        episode_id=episode_id or f"{source.episode_id}/atomic{start}-{end}",
+        dataset_name=source.dataset_name,
+        branch=Branch.ATOMIC,
+        images=list(source.images[sl]),
+        positions=source.positions[sl],
+        yaws=source.yaws[sl],
+        observed=np.ones(end + 1 - start, bool),
+        instructions=(command,),
+        waypoint_spacing=source.waypoint_spacing,
+        file_path=source.file_path,
+        source_episode_id=source.episode_id,
+        source_start=source.source_start + start,
+        atomic_command=command,
+    )
+
+
+def write_episodes(
+    data_dir: str | Path,
+    name: str,
+    splits: Mapping[str, Iterable[Episode]],
+    *,
+    version: str = "1.0.0",
+    description: str = "",
+) -> Path:
+    """Writes episodes as an RLDS dataset `data_dir/name/version` readable by `cast_jax.data.rlds`.
+
+    Episode ids must be unique within a split. Returns the dataset directory.
+    """
+    import tensorflow_datasets as tfds
+
+    def examples(split: str, episodes: Iterable[Episode]):
+        seen: set[str] = set()
+        for ep in episodes:
+            if ep.episode_id in seen:
+                raise ValueError(f"dataset {name!r}, split {split!r}: duplicate episode id {ep.episode_id!r}")
+            seen.add(ep.episode_id)
+            yield ep.episode_id, ep.to_example()
+
+    builder = tfds.dataset_builders.store_as_tfds_dataset(
+        name=name,
+        version=version,
+        features=episode_features(),
+        split_datasets={split: examples(split, eps) for split, eps in splits.items()},
+        data_dir=str(data_dir),
+        description=description or f"CAST-schema navigation episodes (schema {SCHEMA_VERSION}).",
+    )
+    return Path(builder.data_dir)
