@@ -1,0 +1,1 @@
+"""The CAST augmentation pipeline: atomic decomposition, labeling stages and counterfactual generation."""
