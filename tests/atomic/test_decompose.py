@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -46,7 +47,7 @@ def test_segments_are_ordered_disjoint_and_short(traj, spacing):
     positions, yaws = traj
     segments = decompose(positions, yaws, waypoint_spacing=spacing)
     covered = np.zeros(len(yaws), int)
-    for prev, seg in zip(segments, segments[1:], strict=False):
+    for prev, seg in itertools.pairwise(segments):
         assert seg.start >= prev.end
     for seg in segments:
         assert 0 <= seg.start < seg.end < len(yaws)
