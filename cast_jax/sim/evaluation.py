@@ -1,0 +1,181 @@
+"""Closed-loop trials: render, ask the policy, drive through the PD controller, judge the rollout."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from cast_jax.sim import report
+from cast_jax.sim.constants import ACTION_HORIZON, IMAGE_SIZE, ROBOT_RADIUS, WAYPOINT_SPACING
+from cast_jax.sim.controller import ControllerConfig, PDController, integrate_unicycle
+from cast_jax.sim.detectors import Rollout
+from cast_jax.sim.policies import Episode, Policy
+from cast_jax.sim.render import Renderer
+from cast_jax.sim.tasks import CATEGORIES, Task, build_task, select_tasks
+
+STOP_STEPS = 4  # a robot that has not moved for this many control steps has stopped
+
+
+class PolicyOutputError(ValueError):
+    """A policy returned something that is not a finite (horizon, 2) action chunk."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    """One rollout: poses (T, 3) at 4 Hz from the start, what it touched, and the verdict."""
+
+    poses: np.ndarray
+    collided_with: str | None
+    success: bool
+    stopped: bool
+
+    def summary(self) -> dict:
+        return {
+            "success": self.success,
+            "steps": len(self.poses) - 1,
+            "collided_with": self.collided_with,
+            "stopped": self.stopped,
+            "start": [round(float(v), 4) for v in self.poses[0]],
+            "end": [round(float(v), 4) for v in self.poses[-1]],
+        }
+
+
+def check_chunk(chunk: object, horizon: int, where: str) -> np.ndarray:
+    """The chunk as float64 (horizon, 2), or a PolicyOutputError saying what is wrong with it."""
+    try:
+        array = np.asarray(chunk, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise PolicyOutputError(f"{where}: policy output is not numeric ({err})") from err
+    if array.shape != (horizon, 2):
+        raise PolicyOutputError(
+            f"{where}: policy returned shape {array.shape}; expected ({horizon}, 2) per-step "
+            "(dx, dy) deltas in waypoint-spacing units"
+        )
+    if not np.isfinite(array).all():
+        raise PolicyOutputError(f"{where}: policy returned non-finite values {array.tolist()}")
+    return array
+
+
+def start_poses(task: Task, trials: int, seed: int) -> list[np.ndarray]:
+    """Seeded start poses (3,) jittered around the world's canonical start, all clear of obstacles."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, task.world.seed, 11]))
+    base, poses = np.array(task.world.start), []
+    while len(poses) < trials:
+        pose = base + rng.uniform([-0.3, -0.4, -0.25], [0.3, 0.4, 0.25])
+        if task.world.clearance(pose[None, :2])[0] > ROBOT_RADIUS + 0.25:
+            poses.append(pose)
+    return poses
+
+
+def run_trial(
+    policy: Policy, task: Task, start: np.ndarray, seed: int, renderer: Renderer,
+    controller: ControllerConfig = ControllerConfig(), horizon: int = ACTION_HORIZON,
+) -> Trial:
+    """Roll `policy` out on `task` from `start` until it stops, touches something or times out."""
+    world = task.world
+    pd = PDController(controller)
+    if hasattr(policy, "reset"):
+        policy.reset(Episode(task, np.array(start), seed))
+    pose, poses, collided, stopped = np.array(start, dtype=np.float64), [np.array(start)], None, False
+    for step in range(task.max_steps):
+        image = renderer.render(pose)
+        if hasattr(policy, "observe_pose"):
+            policy.observe_pose(pose.copy())
+        chunk = check_chunk(policy(image, task.instruction), horizon, f"{task.name} step {step}")
+        speed, turn = pd.command(chunk, WAYPOINT_SPACING)
+        path = integrate_unicycle(pose, speed, turn, controller.dt, controller.substeps)
+        contacts = world.collisions(path[:, :2])
+        hit = next((i for i, c in enumerate(contacts) if c is not None), None)
+        if hit is not None:  # stop at the last free sub-step, in contact
+            collided = contacts[hit]
+            pose = path[hit - 1] if hit > 0 else pose
+            poses.append(pose)
+            break
+        pose = path[-1]
+        poses.append(pose)
+        recent = np.array(poses[-STOP_STEPS - 1:])
+        if len(recent) > STOP_STEPS and np.ptp(recent[:, :2], axis=0).max() < 0.02 and np.ptp(
+            recent[:, 2]
+        ) < 0.02:
+            stopped = True
+            break
+    poses_array = np.array(poses)
+    success = bool(task.rule.check(world, Rollout(poses_array[:, :2], collided)))
+    return Trial(poses_array, None if collided is None else str(collided), success, stopped)
+
+
+def run_evaluation(
+    policy: Policy, out_dir: str | Path | None, tasks: Sequence[str] | None = None,
+    trials: int = 5, seed: int = 0, image_size: int = IMAGE_SIZE,
+    controller: ControllerConfig = ControllerConfig(), policy_name: str = "policy",
+    horizon: int = ACTION_HORIZON, progress: bool = True,
+) -> dict:
+    """Run the steerability benchmark and return (and, with `out_dir`, write) the results.
+
+    Args:
+        policy: (image uint8 (S, S, 3), instruction) -> (horizon, 2) chunk; see `policies`.
+        out_dir: new or empty folder for results.json, results.md and maps/<task>.png; None
+            writes nothing.
+        tasks: selectors (task names, world kinds, categories); None runs all 27 tasks.
+        trials: seeded start states per task.
+        seed: selects every task's world and start states; equal seeds give equal results.
+    Returns:
+        {"tasks": {name: {...per-task counts and trials}}, "categories": {...}, "overall": {...},
+        plus the settings}.
+    """
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    names = select_tasks(tasks)
+    out = prepare_output_dir(out_dir) if out_dir is not None else None
+    results: dict = {
+        "policy": policy_name, "seed": seed, "trials_per_task": trials, "image_size": image_size,
+        "controller": dataclasses.asdict(controller), "tasks": {},
+    }
+    bar = tqdm(total=len(names) * trials, desc=f"evaluating {policy_name}", disable=not progress)
+    for name in names:
+        task = build_task(name, seed)
+        renderer = Renderer(task.world, image_size)
+        runs = []
+        for i, start in enumerate(start_poses(task, trials, seed)):
+            runs.append(run_trial(policy, task, start, seed=task.world.seed + i,
+                                  renderer=renderer, controller=controller, horizon=horizon))
+            bar.update(1)
+        wins = sum(t.success for t in runs)
+        results["tasks"][name] = {
+            "kind": task.kind, "category": task.category, "instruction": task.instruction,
+            "world_seed": task.world.seed, "successes": wins, "trials": trials,
+            "success_rate": round(wins / trials, 4), "runs": [t.summary() for t in runs],
+        }
+        if out is not None:
+            report.draw_task_map(task, runs, out / "maps" / f"{name.replace('/', '__')}.png")
+    bar.close()
+    results["categories"] = {
+        cat: _tally([r for r in results["tasks"].values() if r["category"] == cat])
+        for cat in CATEGORIES if any(r["category"] == cat for r in results["tasks"].values())
+    }
+    results["overall"] = _tally(list(results["tasks"].values()))
+    if out is not None:
+        (out / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+        (out / "results.md").write_text(report.markdown_table(results))
+    return results
+
+
+def _tally(rows: list[dict]) -> dict:
+    wins, total = sum(r["successes"] for r in rows), sum(r["trials"] for r in rows)
+    return {"successes": wins, "trials": total, "success_rate": round(wins / max(total, 1), 4)}
+
+
+def prepare_output_dir(out_dir: str | Path) -> Path:
+    """Create `out_dir`, refusing one that already holds anything (nothing is overwritten)."""
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FileExistsError(
+            f"output folder {out} already exists and is not empty; choose a new or empty folder"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    return out

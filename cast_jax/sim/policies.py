@@ -1,0 +1,106 @@
+"""The policy interface of the benchmark and its built-in reference policies.
+
+A policy is any callable (image uint8 (H, W, 3), instruction) -> action chunk (horizon, 2) of
+per-step (dx, dy) deltas in the robot frame, divided by the waypoint spacing. Two optional hooks:
+`reset(episode)` before each trial, and, for privileged policies only, `observe_pose(pose)` before
+each call. Learned policies must use neither; the oracle uses both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+from cast_jax.sim import geometry
+from cast_jax.sim.constants import ACTION_HORIZON, WAYPOINT_SPACING
+from cast_jax.sim.planner import Planner, path_ahead
+from cast_jax.sim.tasks import Task
+
+Policy = Callable[[np.ndarray, str], np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """What `reset` is told at the start of a trial."""
+
+    task: Task
+    start: np.ndarray  # (3,) pose x, y, yaw
+    seed: int
+
+
+def deltas_along(points: np.ndarray, pose: np.ndarray, spacing: float = WAYPOINT_SPACING) -> np.ndarray:
+    """The action chunk (H, 2) that visits world points (H, 2) in order from `pose`."""
+    local = geometry.to_robot_frame(points, pose)
+    return np.diff(np.concatenate([np.zeros((1, 2)), local]), axis=0) / spacing
+
+
+class OraclePolicy:
+    """Privileged planner: follows a shortest collision-free path to the task's goal, then stops."""
+
+    def __init__(self, horizon: int = ACTION_HORIZON, replan_distance: float = 0.6) -> None:
+        self.horizon, self.replan_distance = horizon, replan_distance
+        self._planners: dict[tuple[str, int], Planner] = {}
+        self._pose = np.zeros(3)
+
+    def _planner(self, task: Task) -> Planner:
+        key = (task.world.kind, task.world.seed)
+        if key not in self._planners:
+            self._planners = {key: Planner(task.world)}  # one world at a time is enough
+        return self._planners[key]
+
+    def reset(self, episode: Episode) -> None:
+        self._task = episode.task
+        self._plan(np.asarray(episode.start, dtype=np.float64))
+
+    def _plan(self, pose: np.ndarray) -> None:
+        self._path = self._planner(self._task).plan_route(pose, self._task.oracle_goals(pose))
+        self._progress = 0
+
+    def observe_pose(self, pose: np.ndarray) -> None:
+        self._pose = np.asarray(pose, dtype=np.float64)
+
+    def __call__(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        position = self._pose[:2]
+        if np.linalg.norm(self._path[-1] - position) < 0.1:
+            return np.zeros((self.horizon, 2))
+        if np.min(np.linalg.norm(self._path[self._progress:] - position, axis=1)) > self.replan_distance:
+            self._plan(self._pose)
+        points, self._progress = path_ahead(self._path, position, WAYPOINT_SPACING, self.horizon,
+                                            self._progress)
+        return deltas_along(points, self._pose)
+
+
+class ForwardPolicy:
+    """Drives straight ahead at nominal speed, whatever it sees or is told."""
+
+    def __init__(self, horizon: int = ACTION_HORIZON) -> None:
+        self.horizon = horizon
+
+    def __call__(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        return np.tile([1.0, 0.0], (self.horizon, 1))
+
+
+class RandomPolicy:
+    """A random arc per call: speed in [0, 1] of nominal, heading change up to 0.5 rad per step."""
+
+    def __init__(self, horizon: int = ACTION_HORIZON) -> None:
+        self.horizon = horizon
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, episode: Episode) -> None:
+        self._rng = np.random.default_rng(episode.seed)
+
+    def __call__(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        speed = self._rng.uniform(0.0, 1.0)
+        turn = self._rng.uniform(-0.5, 0.5)
+        heading = turn * (np.arange(self.horizon) + 0.5)
+        return speed * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+
+
+BUILTIN_POLICIES: dict[str, Callable[[], Policy]] = {
+    "oracle": OraclePolicy,
+    "forward": ForwardPolicy,
+    "random": RandomPolicy,
+}
