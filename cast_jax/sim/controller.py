@@ -38,8 +38,8 @@ def chunk_waypoints(chunk: np.ndarray, spacing: float = WAYPOINT_SPACING) -> np.
 class PDController:
     """Steers toward one waypoint of each chunk; keeps the previous heading error for the D term."""
 
-    def __init__(self, config: ControllerConfig = ControllerConfig()) -> None:
-        self.config = config
+    def __init__(self, config: ControllerConfig | None = None) -> None:
+        self.config = config or ControllerConfig()
         self._previous_error = 0.0
 
     def reset(self) -> None:

@@ -74,10 +74,10 @@ def start_poses(task: Task, trials: int, seed: int) -> list[np.ndarray]:
 
 def run_trial(
     policy: Policy, task: Task, start: np.ndarray, seed: int, renderer: Renderer,
-    controller: ControllerConfig = ControllerConfig(), horizon: int = ACTION_HORIZON,
+    controller: ControllerConfig | None = None, horizon: int = ACTION_HORIZON,
 ) -> Trial:
     """Roll `policy` out on `task` from `start` until it stops, touches something or times out."""
-    world = task.world
+    world, controller = task.world, controller or ControllerConfig()
     pd = PDController(controller)
     if hasattr(policy, "reset"):
         policy.reset(Episode(task, np.array(start), seed))
@@ -112,7 +112,7 @@ def run_trial(
 def run_evaluation(
     policy: Policy, out_dir: str | Path | None, tasks: Sequence[str] | None = None,
     trials: int = 5, seed: int = 0, image_size: int = IMAGE_SIZE,
-    controller: ControllerConfig = ControllerConfig(), policy_name: str = "policy",
+    controller: ControllerConfig | None = None, policy_name: str = "policy",
     horizon: int = ACTION_HORIZON, progress: bool = True,
 ) -> dict:
     """Run the steerability benchmark and return (and, with `out_dir`, write) the results.
@@ -130,6 +130,7 @@ def run_evaluation(
     """
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
+    controller = controller or ControllerConfig()
     names = select_tasks(tasks)
     out = prepare_output_dir(out_dir) if out_dir is not None else None
     results: dict = {

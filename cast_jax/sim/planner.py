@@ -12,7 +12,7 @@ import functools
 from collections.abc import Iterable
 
 import numpy as np
-from scipy import sparse
+from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from cast_jax.sim import geometry
@@ -63,7 +63,12 @@ class Planner:
         self.clearance = np.concatenate(
             [world.clearance(chunk) for chunk in np.array_split(flat, max(1, len(flat) // 4096))]
         ).reshape(self.shape)
-        self.free = self.clearance > ROBOT_RADIUS + margin
+        # Only the free space connected to the world's start counts: not the outside of a building.
+        labels, _ = ndimage.label(self.clearance > ROBOT_RADIUS + margin, structure=np.ones((3, 3)))
+        start_label = labels[self._rc(np.array(world.start[:2]))]
+        if start_label == 0:
+            raise NoPathError(f"the start of {world.kind} world {world.seed} is not free")
+        self.free = labels == start_label
         # Up to 3x cost within 0.6 m of an obstacle keeps paths off walls without long detours.
         self.cost = 1.0 + 2.0 * np.clip((0.6 - self.clearance) / 0.35, 0.0, 1.0)
 
@@ -86,12 +91,16 @@ class Planner:
             (np.concatenate(weight), (np.concatenate(src), np.concatenate(dst))), shape=(n, n)
         )
 
+    def _rc(self, point: np.ndarray) -> tuple[int, int]:
+        """(row, column) of the grid cell holding `point`, clipped to the grid."""
+        rc = np.floor((np.asarray(point) - self.origin) / self.res).astype(int)[::-1]
+        return tuple(int(v) for v in np.clip(rc, 0, np.array(self.shape) - 1))
+
     def _cell(self, point: np.ndarray) -> int:
         """Flat index of the free cell nearest to `point` (the point itself may be blocked)."""
-        rc = np.floor((np.asarray(point) - self.origin) / self.res).astype(int)[::-1]
-        rc = np.clip(rc, 0, np.array(self.shape) - 1)
-        if self.free[tuple(rc)]:
-            return int(np.ravel_multi_index(tuple(rc), self.shape))
+        rc = self._rc(point)
+        if self.free[rc]:
+            return int(np.ravel_multi_index(rc, self.shape))
         free = np.argwhere(self.free)
         if not len(free):
             raise NoPathError("the world has no free space")

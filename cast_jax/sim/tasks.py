@@ -70,7 +70,7 @@ class Task:
             forward /= np.linalg.norm(forward)
             left = np.array([-forward[1], forward[0]]) * (1.0 if rule.side == "left" else -1.0)
             return [Goal.at(target.position + left * (target.extent + 0.55), 0.15)]
-        guide = [world.structure(s).guide for s in rule.structures][0]
+        guide = world.structure(rule.structures[0]).guide
         return [Goal.at(point, 0.2) for point in guide]
 
 
