@@ -1,0 +1,140 @@
+"""The model-ready batch: one preprocessing function shared by training and serving.
+
+`make_model_inputs` returns a dict of numpy arrays with leading batch axis B:
+
+    image         uint8 [B, h, w, 3]        (window T > 1: [B, T, h, w, 3] plus image_mask bool [B, T])
+                  raw pixels; the model scales to [-1, 1] on device (4x less host->device traffic).
+    tokens        int32 [B, L]               L = max_prefix_len + max_suffix_len
+    input_mask    bool  [B, L]               real (non-padding) tokens
+    mask_ar       bool  [B, L]               suffix tokens (causal); prefix is bidirectional with the image
+    loss_mask     bool  [B, L]               suffix tokens that carry a target: the action tokens of real
+                                             chunk steps, and EOS
+    actions       float32 [B, H, D]          normalized targets (training only)
+    action_mask   bool  [B, H]               False on padded chunk steps (training only)
+    dataset_id    int32 [B], branch_id int32 [B]   when given: index into DataPipeline.dataset_names and
+                                             cast_jax.data.schema.Branch (hindsight 0, counterfactual 1, atomic 2)
+
+Text layout (cast_jax.tokenizers.prompt): [BOS] prompt ["\\n"] | action tokens [EOS] | padding. At serving
+time (actions=None) only the prefix is laid out: L = max_prefix_len and no loss mask is meaningful.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from cast_jax.tokenizers.action import BinActionTokenizer
+from cast_jax.tokenizers.prompt import build_text_batch
+from cast_jax.tokenizers.text import TextTokenizer
+
+
+@dataclasses.dataclass(frozen=True)
+class TokenizerSpec:
+    """Everything that fixes the token layout; saved with checkpoints so serving matches training.
+
+    Attributes:
+      spm_model_path: sentencepiece model file.
+      action: the action-bin tokenizer (bins, horizon, dim, first id).
+      max_prefix_len: room for BOS + prompt + newline (longer prompts are truncated).
+      prompt_template: how an instruction becomes the prompt text ("{instruction}" is replaced).
+    """
+
+    spm_model_path: str
+    action: BinActionTokenizer
+    max_prefix_len: int = 32
+    prompt_template: str = "{instruction}"
+
+    @property
+    def max_suffix_len(self) -> int:
+        return self.action.num_tokens + 1  # + EOS
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"spm_model_path": self.spm_model_path, "action": self.action.to_dict(),
+                "max_prefix_len": self.max_prefix_len, "prompt_template": self.prompt_template}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TokenizerSpec:
+        return cls(spm_model_path=d["spm_model_path"], action=BinActionTokenizer.from_dict(d["action"]),
+                   max_prefix_len=int(d["max_prefix_len"]), prompt_template=d["prompt_template"])
+
+
+class PromptEncoder:
+    """Text tokenizer + prompt template with a cache (instructions repeat a lot within a dataset)."""
+
+    def __init__(self, spec: TokenizerSpec, max_cache: int = 100_000):
+        self.spec = spec
+        self.text = TextTokenizer(spec.spm_model_path)
+        self._cache: dict[str, list[int]] = {}
+        self._max_cache = max_cache
+
+    def __call__(self, instruction: str) -> list[int]:
+        ids = self._cache.get(instruction)
+        if ids is None:
+            ids = self.text.encode(self.spec.prompt_template.format(instruction=instruction.strip()))
+            if len(self._cache) < self._max_cache:
+                self._cache[instruction] = ids
+        return ids
+
+
+def make_model_inputs(
+    images: np.ndarray,
+    instructions: Sequence[str | bytes],
+    actions: np.ndarray | None,
+    *,
+    encoder: PromptEncoder,
+    action_mask: np.ndarray | None = None,
+    image_mask: np.ndarray | None = None,
+    dataset_id: np.ndarray | None = None,
+    branch_id: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Raw frames + instructions (+ normalized actions) -> the model-ready batch (module docstring).
+
+    Args:
+      images: uint8 [B, h, w, 3] or [B, T, h, w, 3].
+      instructions: B strings (bytes are decoded as UTF-8).
+      actions: float [B, H, D] normalized action chunks, or None at serving time.
+      encoder: the prompt encoder built from the checkpoint's TokenizerSpec.
+      action_mask: bool [B, H]; default all True.
+      image_mask: bool [B, T] for windowed images; default all True.
+    """
+    images = np.asarray(images)
+    if images.dtype != np.uint8 or images.ndim not in (4, 5) or images.shape[-1] != 3:
+        raise ValueError(f"images must be uint8 [B, h, w, 3] or [B, T, h, w, 3], got {images.dtype} {images.shape}")
+    b = images.shape[0]
+    if len(instructions) != b:
+        raise ValueError(f"{len(instructions)} instructions for {b} images")
+    texts = [s.decode("utf-8") if isinstance(s, bytes) else s for s in instructions]
+    prompts = [encoder(t) for t in texts]
+    spec = encoder.spec
+    out: dict[str, np.ndarray] = {"image": images}
+    if images.ndim == 5:
+        out["image_mask"] = np.ones(images.shape[:2], bool) if image_mask is None else np.asarray(image_mask, bool)
+    if actions is None:
+        text = build_text_batch(prompts, None, max_prefix_len=spec.max_prefix_len, max_suffix_len=0,
+                                newline_id=encoder.text.newline_id)
+    else:
+        actions = np.asarray(actions, np.float32)
+        tok = spec.action
+        if actions.shape != (b, tok.horizon, tok.action_dim):
+            raise ValueError(f"actions shape {actions.shape}, expected {(b, tok.horizon, tok.action_dim)}")
+        step_valid = np.ones((b, tok.horizon), bool) if action_mask is None else np.asarray(action_mask, bool)
+        action_ids = tok.encode(actions)  # [B, H*D]
+        text = build_text_batch(prompts, [a.tolist() for a in action_ids], max_prefix_len=spec.max_prefix_len,
+                                max_suffix_len=spec.max_suffix_len, newline_id=encoder.text.newline_id)
+        # Action tokens of padded chunk steps carry no target.
+        token_valid = np.repeat(step_valid, tok.action_dim, axis=1)  # [B, H*D]
+        cols = text["prefix_len"][:, None] + np.arange(tok.num_tokens)[None, :]
+        rows = np.arange(b)[:, None]
+        text["loss_mask"][rows, cols] &= token_valid
+        out["actions"] = actions
+        out["action_mask"] = step_valid
+    for k in ("tokens", "input_mask", "mask_ar", "loss_mask"):
+        out[k] = text[k]
+    if dataset_id is not None:
+        out["dataset_id"] = np.asarray(dataset_id, np.int32)
+    if branch_id is not None:
+        out["branch_id"] = np.asarray(branch_id, np.int32)
+    return out

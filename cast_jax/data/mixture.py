@@ -1,0 +1,36 @@
+"""Weighted mixing of sources (datasets, or branches of one dataset)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import tensorflow as tf
+
+
+def mixture_weights(weights: Sequence[float], sizes: Sequence[int] | None = None) -> np.ndarray:
+    """Normalized sampling probabilities; with `sizes`, each weight is multiplied by its source's size."""
+    w = np.asarray(weights, np.float64)
+    if sizes is not None:
+        w = w * np.asarray(sizes, np.float64)
+    if w.ndim != 1 or not len(w) or (w < 0).any() or not w.sum() > 0:
+        raise ValueError(f"mixture weights must be non-negative with a positive sum, got {w.tolist()}")
+    return w / w.sum()
+
+
+def mix(datasets: Sequence[tf.data.Dataset], probabilities: np.ndarray, *, seed: int, train: bool) -> tf.data.Dataset:
+    """Training: an infinite stream, each element drawn from source i with probability p_i (sources repeat).
+
+    Evaluation: every source once, one after the other, in order (deterministic full pass).
+    """
+    if len(datasets) == 1:
+        return datasets[0].repeat() if train else datasets[0]
+    if not train:
+        out = datasets[0]
+        for ds in datasets[1:]:
+            out = out.concatenate(ds)
+        return out
+    return tf.data.Dataset.sample_from_datasets(
+        [ds.repeat() for ds in datasets], weights=[float(p) for p in probabilities], seed=seed,
+        stop_on_empty_dataset=False,
+    )
