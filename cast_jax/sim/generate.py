@@ -17,8 +17,14 @@ from PIL import Image
 from tqdm import tqdm
 
 from cast_jax.sim.constants import (
-    CAMERA_FOV, CAMERA_HEIGHT, FRAME_RATE, IMAGE_SIZE, WAYPOINT_SPACING, WORLD_KINDS,
-    check_world_kind, dataset_name,
+    CAMERA_FOV,
+    CAMERA_HEIGHT,
+    FRAME_RATE,
+    IMAGE_SIZE,
+    WAYPOINT_SPACING,
+    WORLD_KINDS,
+    check_world_kind,
+    dataset_name,
 )
 from cast_jax.sim.evaluation import prepare_output_dir
 from cast_jax.sim.explore import ExplorerConfig, explore

@@ -1,0 +1,80 @@
+"""Closed-loop steerability benchmark in the synthetic worlds.
+
+    python -m cast_jax.evaluate --policy=NAME_OR_CHECKPOINT --out=DIR [--tasks=...] [--trials=K]
+        [--seed=S]
+
+NAME is a built-in policy (oracle, forward, random); a directory is a trained checkpoint, loaded
+with `cast_jax.policy.load`. Writes DIR/results.json, DIR/results.md and DIR/maps/<task>.png and
+prints the success table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+
+import numpy as np
+
+from cast_jax.sim import report
+from cast_jax.sim.controller import ControllerConfig
+from cast_jax.sim.evaluation import run_evaluation
+from cast_jax.sim.policies import BUILTIN_POLICIES, Policy
+
+__all__ = ["main", "resolve_policy", "run_evaluation"]
+
+
+def resolve_policy(name_or_path: str) -> Policy:
+    """A built-in policy by name, or a checkpoint directory's policy as a callable."""
+    if name_or_path in BUILTIN_POLICIES:
+        return BUILTIN_POLICIES[name_or_path]()
+    path = Path(name_or_path)
+    if not path.is_dir():
+        raise ValueError(
+            f"unknown policy {name_or_path!r}: not a built-in ({', '.join(BUILTIN_POLICIES)}) "
+            "and not a checkpoint directory"
+        )
+    try:
+        policy_module = importlib.import_module("cast_jax.policy")
+    except ModuleNotFoundError as err:
+        if err.name not in ("cast_jax.policy", "cast_jax"):
+            raise
+        raise RuntimeError(
+            "checkpoint policies need the trainer's cast_jax.policy module, which is not "
+            "installed in this checkout"
+        ) from err
+    loaded = policy_module.load(path)
+
+    def act(image: np.ndarray, instruction: str) -> np.ndarray:
+        return loaded.act(image, instruction)
+
+    return act
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--policy", required=True,
+                        help=f"{' | '.join(BUILTIN_POLICIES)} or a checkpoint directory")
+    parser.add_argument("--out", required=True, help="new or empty output folder")
+    parser.add_argument("--tasks", default=None,
+                        help="comma-separated task names, world kinds or categories (default: all)")
+    parser.add_argument("--trials", type=int, default=5, help="seeded start states per task")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--image_size", type=int, default=128)
+    parser.add_argument("--max_speed", type=float, default=ControllerConfig.max_speed)
+    parser.add_argument("--max_turn_rate", type=float, default=ControllerConfig.max_turn_rate)
+    args = parser.parse_args(argv)
+    policy = resolve_policy(args.policy)
+    results = run_evaluation(
+        policy, args.out, tasks=args.tasks.split(",") if args.tasks else None,
+        trials=args.trials, seed=args.seed, image_size=args.image_size,
+        controller=ControllerConfig(max_speed=args.max_speed, max_turn_rate=args.max_turn_rate),
+        policy_name=args.policy,
+    )
+    print(report.text_table(results))
+    print(f"results written to {args.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""The oracle labeler: instructions from privileged scene knowledge, standing in for the VLM.
+
+`OracleLabeler(scene, positions, yaws)` answers the two questions the CAST pipeline asks a VLM:
+  * `hindsight(start, end)`: instructions the trajectory span [start, end] satisfies ("move to the
+    blue garbage bin", "move along the glass wall on the left", "move to the left of the pillar");
+  * `counterfactuals(frame)`: at a decision point, feasible alternative instructions, each with the
+    atomic command that starts it, all different from the command actually executed there.
+Every claim is checked geometrically against the world, so labels are correct by construction
+(the paper's VLM labels were about 60-70% accurate).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from cast_jax import atomic_commands as ac
+from cast_jax.atomic_commands import AtomicCommand
+from cast_jax.sim import detectors, geometry
+from cast_jax.sim.constants import ACTION_HORIZON, ROBOT_RADIUS
+from cast_jax.sim.scene import Scene, load_trajectory
+from cast_jax.sim.world import SceneObject
+
+# Yaw change (rad) and speed (fraction of nominal) of the canonical motion behind each command,
+# over one action chunk; used to check that a counterfactual is collision-free.
+_PRIMITIVES: dict[AtomicCommand, tuple[float, float]] = {
+    AtomicCommand.TURN_LEFT: (np.pi / 2, 0.5),
+    AtomicCommand.TURN_RIGHT: (-np.pi / 2, 0.5),
+    AtomicCommand.ADJUST_LEFT: (0.3, 1.0),
+    AtomicCommand.ADJUST_RIGHT: (-0.3, 1.0),
+    AtomicCommand.GO_FORWARD: (0.0, 1.0),
+    AtomicCommand.STOP: (0.0, 0.0),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Counterfactual:
+    command: AtomicCommand
+    instruction: str
+
+
+def primitive_path(pose: np.ndarray, command: AtomicCommand, spacing: float,
+                   horizon: int = ACTION_HORIZON) -> np.ndarray:
+    """World positions (horizon, 2) of the canonical motion for `command` from `pose`."""
+    total_turn, speed = _PRIMITIVES[command]
+    heading = total_turn * (np.arange(horizon) + 0.5) / horizon
+    deltas = speed * spacing * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    return geometry.to_world_frame(np.cumsum(deltas, axis=0), pose)
+
+
+class OracleLabeler:
+    """Labels one trajectory: its scene plus positions (N, 2) and yaws (N,)."""
+
+    def __init__(self, scene: Scene, positions: np.ndarray, yaws: np.ndarray) -> None:
+        positions, yaws = np.asarray(positions, np.float64), np.asarray(yaws, np.float64).reshape(-1)
+        if positions.shape != (len(yaws), 2) or len(scene.frames) != len(yaws):
+            raise ValueError(
+                f"positions {positions.shape}, yaws {yaws.shape} and {len(scene.frames)} scene "
+                "frames disagree"
+            )
+        self.scene, self.world = scene, scene.world
+        self.positions, self.yaws = positions, yaws
+
+    @classmethod
+    def from_dir(cls, traj_dir: str | Path) -> OracleLabeler:
+        """Label a generated trajectory folder (reads its pickle: trusted folders only)."""
+        return cls(*load_trajectory(traj_dir))
+
+    def pose(self, i: int) -> np.ndarray:
+        return np.array([*self.positions[i], self.yaws[i]])
+
+    def _visible(self, frame: int) -> list[tuple[SceneObject, float, float]]:
+        """(object, bearing, distance) of what frame `frame` shows, nearest first."""
+        return [(self.world.object(s.id), s.bearing, s.distance) for s in self.scene.frames[frame]]
+
+    # -- hindsight --------------------------------------------------------------------------
+
+    def hindsight(self, start: int, end: int) -> list[str]:
+        """Instructions that the span of frames [start, end] (inclusive) satisfies."""
+        if not 0 <= start < end < len(self.yaws):
+            raise ValueError(f"need 0 <= start < end < {len(self.yaws)}, got {start}, {end}")
+        p = self.positions[start: end + 1]
+        rollout = detectors.Rollout(p)
+        labels: list[str] = []
+        seen_at_start = {o.id for o, _, _ in self._visible(start)}
+        for obj in self.world.objects:
+            ref = self.world.reference(obj)
+            if ref is None:
+                continue
+            d = obj.distance(p)
+            if d[-1] <= 0.8 and d[0] - d[-1] >= 1.0:
+                labels.append(f"move to {ref}")
+            elif obj.id in seen_at_start and d[0] - d[-1] >= 1.0:
+                for side in ("left", "right"):
+                    if detectors.beside(self.world, rollout, obj.id, side):
+                        labels.append(f"move to the {side} of {ref}")
+            closest = int(np.argmin(d))
+            if d[closest] <= 1.2 and 0 < closest < len(p) - 3 and d[-1] > d[closest] + 0.5:
+                local = geometry.to_robot_frame(obj.position, self.pose(start + closest))
+                if abs(local[1]) > abs(local[0]):  # beside the robot at the closest point
+                    labels.append(f"move past {ref} on the {'left' if local[1] > 0 else 'right'}")
+        for structure in self.world.structures:
+            if structure.members and detectors.along(self.world, rollout, (structure.id,)):
+                labels.append(f"move along the {structure.name}{self._structure_side(structure, p, start)}")
+        turn = float(geometry.wrap_angle(self.yaws[end] - self.yaws[start]))
+        travel = geometry.path_length(p)
+        if abs(turn) > 1.2:
+            labels.append(f"turn {'left' if turn > 0 else 'right'}")
+        elif not labels and travel > 1.5 and abs(turn) < 0.3:
+            labels.append("go straight ahead")
+        if travel < 0.3:
+            labels.append("stay where you are")
+        return labels
+
+    def _structure_side(self, structure, p: np.ndarray, start: int) -> str:
+        """" on the left" / " on the right" for a wall beside the robot's path, else ""."""
+        if not any(m.startswith("wall") for m in structure.members):
+            return ""
+        d = self.world.distance_to(structure.id, p)
+        i = int(np.argmin(d))
+        guide = np.array(structure.guide)
+        nearest = guide[np.argmin(np.linalg.norm(guide - p[i], axis=1))]
+        local = geometry.to_robot_frame(nearest, self.pose(start + i))
+        return f" on the {'left' if local[1] > 0 else 'right'}"
+
+    # -- counterfactuals ----------------------------------------------------------------------
+
+    def executed_command(self, frame: int) -> AtomicCommand | None:
+        """The atomic command of the motion from `frame` over the next MAX_SEGMENT_STEPS steps."""
+        end = min(frame + ac.MAX_SEGMENT_STEPS, len(self.yaws) - 1)
+        if end == frame:
+            return AtomicCommand.STOP
+        travel = float(np.linalg.norm(self.positions[end] - self.positions[frame]))
+        return ac.command_for_motion(self.yaws[end] - self.yaws[frame], travel)
+
+    def counterfactuals(self, frame: int) -> list[Counterfactual]:
+        """Feasible alternatives at `frame`, one per atomic command other than the executed one."""
+        if not 0 <= frame < len(self.yaws):
+            raise ValueError(f"frame {frame} outside [0, {len(self.yaws)})")
+        pose, executed = self.pose(frame), self.executed_command(frame)
+        visible = [(o, b, d) for o, b, d in self._visible(frame) if self.world.reference(o)]
+        out = []
+        for command in AtomicCommand:
+            if command == executed:
+                continue
+            path = primitive_path(pose, command, self.scene.waypoint_spacing)
+            if self.world.clearance(path).min() < ROBOT_RADIUS:
+                continue  # that motion would collide here
+            out.append(Counterfactual(command, self._phrase(command, visible)))
+        return out
+
+    def _phrase(self, command: AtomicCommand, visible: list) -> str:
+        def first(condition) -> str | None:
+            return next((self.world.reference(o) for o, b, d in visible if condition(b, d)), None)
+
+        if command in (AtomicCommand.TURN_LEFT, AtomicCommand.TURN_RIGHT):
+            side = 1.0 if command == AtomicCommand.TURN_LEFT else -1.0
+            ref = first(lambda b, d: side * b > 0.35 and d < 6.0)
+            return f"{command.value} toward {ref}" if ref else command.value
+        if command in (AtomicCommand.ADJUST_LEFT, AtomicCommand.ADJUST_RIGHT):
+            word = "left" if command == AtomicCommand.ADJUST_LEFT else "right"
+            ref = first(lambda b, d: abs(b) < 0.35 and d < 3.0)
+            return f"veer {word} around {ref}" if ref else f"veer slightly {word}"
+        if command == AtomicCommand.GO_FORWARD:
+            ref = first(lambda b, d: abs(b) < 0.25 and d < 6.0)
+            return f"go forward toward {ref}" if ref else "go straight ahead"
+        ref = first(lambda b, d: abs(b) < 0.5 and d < 1.5)
+        return f"stop in front of {ref}" if ref else "stop here"
