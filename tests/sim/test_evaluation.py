@@ -1,0 +1,112 @@
+import json
+
+import numpy as np
+import pytest
+
+from cast_jax import evaluate
+from cast_jax.sim.evaluation import STOP_STEPS, PolicyOutputError, run_evaluation
+from cast_jax.sim.policies import ForwardPolicy, OraclePolicy, RandomPolicy
+from cast_jax.sim.tasks import CATEGORIES, TASKS, build_task, select_tasks
+
+FAST = ["office/chair", "kitchen/left_of_pillar", "park/hedge"]
+
+
+def test_suite_shape():
+    assert len(TASKS) >= 27
+    for kind in ("office", "kitchen", "park"):
+        cats = [t.category for t in TASKS.values() if t.kind == kind]
+        assert {c: cats.count(c) for c in CATEGORIES} == {c: 3 for c in CATEGORIES}
+    assert select_tasks(["park", "park/hedge"]) == [n for n in TASKS if n.startswith("park/")]
+    assert len(select_tasks(["continuous"])) == 9
+
+
+def test_tasks_are_seeded_and_refer_to_their_world():
+    a, b = build_task("office/chair", 0), build_task("office/chair", 0)
+    assert a == b
+    target = a.world.object(a.rule.target)
+    assert a.instruction == f"move to the {target.colour} chair"
+    assert build_task("office/chair", 1).world != a.world
+
+
+def test_oracle_succeeds_and_baselines_do_not(tmp_path):
+    oracle = run_evaluation(OraclePolicy(), tmp_path / "oracle", tasks=FAST, trials=2,
+                            progress=False)
+    assert oracle["overall"]["success_rate"] == 1.0
+    assert {p.name for p in (tmp_path / "oracle").iterdir()} == {"maps", "results.json",
+                                                                 "results.md"}
+    assert len(list((tmp_path / "oracle" / "maps").glob("*.png"))) == len(FAST)
+    assert json.loads((tmp_path / "oracle" / "results.json").read_text())["overall"] == oracle[
+        "overall"]
+    assert "| office/chair | object |" in (tmp_path / "oracle" / "results.md").read_text()
+    forward = run_evaluation(ForwardPolicy(), None, tasks=FAST, trials=2, progress=False)
+    assert forward["overall"]["success_rate"] == 0.0
+
+
+def test_evaluation_is_deterministic():
+    a = run_evaluation(RandomPolicy(), None, tasks=FAST[:2], trials=2, seed=3, progress=False)
+    b = run_evaluation(RandomPolicy(), None, tasks=FAST[:2], trials=2, seed=3, progress=False)
+    assert a == b
+    c = run_evaluation(RandomPolicy(), None, tasks=FAST[:2], trials=2, seed=4, progress=False)
+    assert c["tasks"]["office/chair"]["runs"] != a["tasks"]["office/chair"]["runs"]
+
+
+@pytest.mark.parametrize(
+    ("output", "match"),
+    [(np.zeros((8, 3)), r"shape \(8, 3\)"), (np.zeros(16), r"shape \(16,\)"),
+     (np.full((8, 2), np.nan), "non-finite"), ("left", "not numeric")],
+)
+def test_bad_policy_output(output, match):
+    with pytest.raises(PolicyOutputError, match=match):
+        run_evaluation(lambda image, text: output, None, tasks=["office/chair"], trials=1,
+                       progress=False)
+
+
+def test_policy_sees_image_and_instruction():
+    seen = []
+
+    def policy(image, instruction):
+        seen.append((image.shape, image.dtype, instruction))
+        return np.zeros((8, 2))
+
+    run_evaluation(policy, None, tasks=["park/bench"], trials=1, image_size=48, progress=False)
+    assert seen[0][:2] == ((48, 48, 3), np.uint8)
+    assert seen[0][2].startswith("move to the ") and seen[0][2].endswith(" bench")
+    assert len(seen) == STOP_STEPS  # a robot that never moves has stopped after STOP_STEPS
+
+
+def test_bad_input_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown task 'office/nothing'"):
+        run_evaluation(ForwardPolicy(), None, tasks=["office/nothing"])
+    (tmp_path / "old.json").write_text("{}")
+    with pytest.raises(FileExistsError, match="not empty"):
+        run_evaluation(ForwardPolicy(), tmp_path, tasks=FAST[:1], trials=1, progress=False)
+    assert [p.name for p in tmp_path.iterdir()] == ["old.json"]
+    with pytest.raises(ValueError, match="unknown policy 'nonsense'"):
+        evaluate.resolve_policy("nonsense")
+
+
+def test_checkpoint_policy_needs_the_trainer(tmp_path):
+    try:
+        import cast_jax.policy  # noqa: F401
+    except ModuleNotFoundError:
+        with pytest.raises(RuntimeError, match="need the trainer"):
+            evaluate.resolve_policy(str(tmp_path))
+    else:
+        pytest.skip("the trainer's cast_jax.policy exists; its own tests cover loading")
+
+
+def test_cli(tmp_path, capsys):
+    results = evaluate.main(["--policy=forward", f"--out={tmp_path / 'out'}",
+                             "--tasks=office/chair", "--trials=1"])
+    assert results["overall"]["trials"] == 1
+    assert "office/chair" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_full_benchmark_oracle_and_baselines():
+    oracle = run_evaluation(OraclePolicy(), None, trials=3, progress=False)
+    assert oracle["overall"]["success_rate"] >= 0.9
+    assert all(c["success_rate"] >= 0.9 for c in oracle["categories"].values())
+    for baseline in (ForwardPolicy(), RandomPolicy()):
+        result = run_evaluation(baseline, None, trials=3, progress=False)
+        assert result["overall"]["success_rate"] <= 0.2
