@@ -62,7 +62,10 @@ class Task(Protocol):
     """A trainable model family. Constructed as ``TaskClass(config, metadata=None)`` (see above)."""
 
     def train_stream(self, process_index: int, process_count: int) -> DataStream:
-        """This host's share of the training data: batches of config.batch_size // process_count examples."""
+        """This host's share of the training data: batches of config.batch_size // process_count examples.
+
+        Called before any compute: raise a clear error here when something training needs (data, pretrained
+        weights) is missing, rather than in the constructor, which also serves dry runs and checkpoints."""
         ...
 
     def eval_stream(self, process_index: int, process_count: int) -> DataStream | None:

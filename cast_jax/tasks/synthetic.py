@@ -1,0 +1,105 @@
+"""A generated, in-memory stream of VLA batches: the trainer's test bench, independent of any dataset.
+
+Each example pairs an image (a bright square at a random place on a dark background) with one of a few
+instructions; the target chunk is the instruction's base trajectory bent towards the square's horizontal
+offset, so a model must read both the instruction and the image to fit it. Batch `i` of host `p` is a
+pure function of (seed, p, i), which makes the stream exactly resumable: its state is the batch index.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+from cast_jax.tasks.base import Batch
+from cast_jax.tokenizers import BinActionTokenizer, TextTokenizer, build_text_batch
+
+INSTRUCTIONS: tuple[str, ...] = (
+    "go forward",
+    "turn left",
+    "turn right",
+    "stop",
+    "adjust left",
+    "adjust right",
+)
+DATASETS: tuple[str, ...] = ("synthetic_a", "synthetic_b")
+NUM_BRANCHES = 3
+
+
+def base_chunk(instruction_index: int, horizon: int) -> np.ndarray:
+    """[H, 2] normalized per-step deltas (dx forward, dy left) of an instruction, in [-0.9, 0.9]."""
+    t = np.arange(1, horizon + 1) / horizon
+    curvature = {0: 0.0, 1: 0.8, 2: -0.8, 3: 0.0, 4: 0.3, 5: -0.3}[instruction_index % 6]
+    speed = 0.0 if instruction_index % 6 == 3 else 0.7
+    return np.stack([speed * np.cos(curvature * t * np.pi / 2), speed * np.sin(curvature * t * np.pi / 2)], -1)
+
+
+class SyntheticVLAStream:
+    """Endless batches in the model-ready layout of cast_jax/data (see `make_batch`)."""
+
+    def __init__(self, text_tokenizer: TextTokenizer, action_tokenizer: BinActionTokenizer, *, batch_size: int,
+                 image_size: int, max_prefix_len: int, seed: int, process_index: int = 0,
+                 instructions: Sequence[str] = INSTRUCTIONS):
+        if action_tokenizer.action_dim != 2:
+            raise ValueError(f"the synthetic stream makes (dx, dy) actions, not {action_tokenizer.action_dim}-d ones")
+        self.text_tokenizer = text_tokenizer
+        self.action_tokenizer = action_tokenizer
+        self.batch_size = batch_size
+        self.image_size = image_size
+        self.max_prefix_len = max_prefix_len
+        self.seed = seed
+        self.process_index = process_index
+        self.instructions = tuple(instructions)
+        self._prompt_ids = [text_tokenizer.encode(s) for s in self.instructions]
+        self._index = 0
+
+    def get_state(self) -> dict[str, Any]:
+        return {"index": self._index}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self._index = int(state["index"])
+
+    def __iter__(self) -> Iterator[Batch]:
+        while True:
+            batch = self.make_batch(self._index)
+            self._index += 1
+            yield batch
+
+    def make_batch(self, index: int) -> Batch:
+        """Batch number `index` of this host: image uint8 [B, S, S, 3]; tokens int32, input_mask, mask_ar,
+        loss_mask bool [B, L]; actions float32 [B, H, 2]; action_mask bool [B, H]; dataset_id, branch_id int32 [B]."""
+        rng = np.random.default_rng([self.seed, self.process_index, index])
+        b, s, h = self.batch_size, self.image_size, self.action_tokenizer.horizon
+        which = rng.integers(0, len(self.instructions), b)
+        offset = rng.uniform(-1.0, 1.0, b)
+        image = np.full((b, s, s, 3), 20, np.uint8)
+        side = max(2, s // 4)
+        cols = ((offset + 1) / 2 * (s - side)).astype(int)
+        rows = rng.integers(0, s - side + 1, b)
+        for i in range(b):
+            image[i, rows[i]:rows[i] + side, cols[i]:cols[i] + side] = (230, 200, 60)
+        actions = np.stack([base_chunk(w, h) for w in which]).astype(np.float32)
+        actions[..., 1] += 0.2 * offset[:, None] * (actions[..., 0] != 0)  # steer towards the square
+        text = build_text_batch([self._prompt_ids[w] for w in which],
+                                list(self.action_tokenizer.encode(actions)),
+                                max_prefix_len=self.max_prefix_len,
+                                max_suffix_len=self.action_tokenizer.num_tokens + 1,
+                                newline_id=self.text_tokenizer.newline_id)
+        return {
+            "image": image,
+            "tokens": text["tokens"],
+            "input_mask": text["input_mask"],
+            "mask_ar": text["mask_ar"],
+            "loss_mask": text["loss_mask"],
+            "actions": actions,
+            "action_mask": np.ones((b, h), bool),
+            "dataset_id": rng.integers(0, len(DATASETS), b).astype(np.int32),
+            "branch_id": rng.integers(0, NUM_BRANCHES, b).astype(np.int32),
+        }
+
+
+def dataset_metadata() -> list[dict[str, Any]]:
+    """Per-dataset normalization of the synthetic stream (identity affine maps, spacing 1 m)."""
+    return [{"name": n, "offset": [0.0, 0.0], "scale": [1.0, 1.0], "waypoint_spacing": 1.0} for n in DATASETS]

@@ -1,0 +1,75 @@
+"""Navigation VLA (the paper's): PaliGemma 3B-224 + 128 action bins, chunks of 8 (dx, dy), CAST mixture.
+
+Variants (``--config=nav:VARIANT``):
+  (none)    the paper's run: init_from a PaliGemma checkpoint, batch 384, lr 1e-4, 40k steps, v4-16 mesh,
+            hindsight + counterfactual + atomic branches.
+  standard  the paper's "Standard VLA" baseline: hindsight labels only.
+  tiny      a tiny random-init model on a small generated stream: seconds per run (tests).
+  demo      the end-to-end demo (python -m cast_jax.demo): a small model on the synthetic world.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from configs import common
+
+# Sampling weights of the CAST branches (hindsight / counterfactual / atomic) in the full mixture.
+CAST_MIXTURE = {"hindsight": 1.0, "counterfactual": 1.0, "atomic": 0.25}
+
+
+def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
+    c = common.trainer_config(task="cast_jax.tasks.vla.VLATask", num_steps=40_000, batch_size=384, lr=1e-4)
+    common.paligemma_fields(c, num_bins=128, horizon=8, action_dim=2)
+    # A TPU v4-16 has 8 chips (one JAX device each, 2 hosts): FSDP over all 8; -1 turns more devices into
+    # data parallelism (16 devices -> data 2 x fsdp 8).
+    c.mesh.data = -1
+    c.mesh.fsdp = 8
+
+    c.data = ml_collections.ConfigDict()
+    c.data.source = "rlds"  # "rlds" (cast_jax/data) or "synthetic" (cast_jax/tasks/synthetic.py)
+    c.data.data_dir = ""  # TFDS folder holding the built datasets
+    c.data.datasets = "gnm"  # comma-separated RLDS dataset names under data_dir
+    c.data.branch_weights = ml_collections.ConfigDict(CAST_MIXTURE)
+    c.data.shuffle_buffer = 50_000
+
+    if variant in (None, ""):
+        return c
+    if variant == "standard":
+        c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 0.0, "atomic": 0.0})
+        return c
+    if variant == "tiny":
+        common.tiny_model(c)
+        c.actions.num_bins = 32
+        c.data.source = "synthetic"
+        c.num_steps = 60
+        c.batch_size = 16
+        c.eval.batch_size = 8
+        c.eval.num_batches = 1
+        c.log_interval = 10
+        c.eval_interval = 0
+        c.save_interval = 20
+        c.mesh.data, c.mesh.fsdp = 1, -1
+        c.mesh.min_shard_bytes = 0  # shard everything that divides, so the tiny model exercises the rule
+        c.optimizer.lr = 3e-3
+        c.optimizer.warmup_steps = 5
+        c.optimizer.weight_decay = 0.0
+        c.metrics.tensorboard = False
+        return c
+    if variant == "demo":
+        common.tiny_model(c, image_size=56)
+        c.model.vision.width = 64
+        c.model.text.update(width=64, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16)
+        c.data.source = "synthetic"
+        c.num_steps = 1500
+        c.batch_size = 32
+        c.eval.batch_size = 32
+        c.eval.num_batches = 2
+        c.log_interval = 50
+        c.eval_interval = 500
+        c.save_interval = 500
+        c.mesh.data, c.mesh.fsdp = 1, -1
+        c.optimizer.lr = 1e-3
+        c.optimizer.warmup_steps = 50
+        return c
+    raise ValueError(f"configs/nav.py: unknown variant {variant!r}; expected one of: standard, tiny, demo")
