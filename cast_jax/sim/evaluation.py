@@ -14,6 +14,7 @@ from cast_jax.sim import report
 from cast_jax.sim.constants import ACTION_HORIZON, IMAGE_SIZE, ROBOT_RADIUS, WAYPOINT_SPACING
 from cast_jax.sim.controller import ControllerConfig, PDController, integrate_unicycle
 from cast_jax.sim.detectors import Rollout
+from cast_jax.sim.files import prepare_output_dir
 from cast_jax.sim.policies import Episode, Policy
 from cast_jax.sim.render import Renderer
 from cast_jax.sim.tasks import CATEGORIES, Task, build_task, select_tasks
@@ -169,14 +170,3 @@ def run_evaluation(
 def _tally(rows: list[dict]) -> dict:
     wins, total = sum(r["successes"] for r in rows), sum(r["trials"] for r in rows)
     return {"successes": wins, "trials": total, "success_rate": round(wins / max(total, 1), 4)}
-
-
-def prepare_output_dir(out_dir: str | Path) -> Path:
-    """Create `out_dir`, refusing one that already holds anything (nothing is overwritten)."""
-    out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise FileExistsError(
-            f"output folder {out} already exists and is not empty; choose a new or empty folder"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    return out

@@ -41,8 +41,7 @@ def _random_free_pose(planner: Planner, rng: np.random.Generator, clearance: flo
     return np.array([*planner.centres[r, c], rng.uniform(-np.pi, np.pi)])
 
 
-def _choose_goal(world: World, planner: Planner, rng: np.random.Generator,
-                 here: np.ndarray) -> Goal:
+def _choose_goal(world: World, planner: Planner, rng: np.random.Generator) -> Goal:
     choice = rng.random()
     obj = world.objects[rng.integers(len(world.objects))]
     if choice < 0.45:  # approach an object and stop in front of it
@@ -67,7 +66,7 @@ def explore(world: World, rng: np.random.Generator, config: ExplorerConfig | Non
     failures = 0
     while len(poses) < frames:
         try:
-            path = planner.plan(pose[:2], _choose_goal(world, planner, rng, pose[:2]))
+            path = planner.plan(pose[:2], _choose_goal(world, planner, rng))
         except NoPathError:
             path = None
         if path is None or geometry.path_length(path) < 1.0:

@@ -26,8 +26,8 @@ from cast_jax.sim.constants import (
     check_world_kind,
     dataset_name,
 )
-from cast_jax.sim.evaluation import prepare_output_dir
 from cast_jax.sim.explore import ExplorerConfig, explore
+from cast_jax.sim.files import prepare_output_dir
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.planner import Planner
 from cast_jax.sim.render import Renderer

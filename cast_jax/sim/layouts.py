@@ -108,13 +108,6 @@ class _Builder:
 _KIND_STREAM = {"office": 101, "kitchen": 202, "park": 303}
 
 
-def _box_walls(b: _Builder, x0: float, y0: float, x1: float, y1: float, material: str) -> None:
-    b.wall(x0, y0, x1, y0, material)
-    b.wall(x1, y0, x1, y1, material)
-    b.wall(x1, y1, x0, y1, material)
-    b.wall(x0, y1, x0, y0, material)
-
-
 def office(seed: int) -> World:
     """A straight hallway with a four-way junction, doors, chairs, bins, a pillar and a person."""
     b = _Builder("office", seed)

@@ -78,7 +78,7 @@ def draw_world(ax, world: World, highlight: Sequence[str] = ()) -> None:
     ax.set_xlim(xmin - 0.5, xmax + 0.5)
     ax.set_ylim(ymin - 0.5, ymax + 0.5)
     ax.set_aspect("equal")
-    ax.set_facecolor((0.93, 0.93, 0.9))
+    ax.set_facecolor((0.82, 0.82, 0.8))
 
 
 def draw_task_map(task: Task, trials: Sequence[Trial], path: Path) -> None:

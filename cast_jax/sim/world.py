@@ -59,7 +59,7 @@ class SceneObject:
     """A named, coloured object standing on the floor.
 
     `shape` is "circle" (size = (radius,)) or "box" (size = (half_length, half_width) along the
-    object's yaw). Objects with `solid` False (none yet) would be drawn but never collide.
+    object's yaw). Every object is solid: the robot collides with its footprint.
     """
 
     id: str
