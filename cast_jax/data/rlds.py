@@ -326,10 +326,10 @@ class SkipCounter:
     def add(self, source_index: int, problems: tf.Tensor) -> tf.Operation:
         row = tf.concat([tf.cast(problems, tf.int64), [0]], 0)
         first = tf.one_hot(tf.argmax(row), len(CHECKS) + 1, dtype=tf.int64) * tf.cast(tf.reduce_any(problems), tf.int64)
-        return self._counts[source_index].assign_add(first)
+        return self._counts.scatter_nd_add([[source_index]], first[None])
 
     def add_no_instruction(self, source_index: int) -> tf.Operation:
-        return self._counts[source_index, self.NO_INSTRUCTION].assign_add(1)
+        return self._counts.scatter_nd_add([[source_index, self.NO_INSTRUCTION]], tf.constant([1], tf.int64))
 
     def as_dict(self) -> dict[str, dict[str, int]]:
         names = [c.field for c in CHECKS] + ["instructions"]
