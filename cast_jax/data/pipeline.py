@@ -313,7 +313,7 @@ class DataPipeline:
                 msg = e.message
                 if rlds.BAD_EPISODE_TAG in msg:
                     detail = msg[msg.index(rlds.BAD_EPISODE_TAG) + len(rlds.BAD_EPISODE_TAG) :].split("\n")[0]
-                    raise rlds.BadEpisodeError(detail.strip(" ]")) from None
+                    raise rlds.BadEpisodeError(detail.strip(" ]").replace("\\'", "'")) from None
                 raise
             except tf.errors.DataLossError as e:
                 raise rlds.CorruptRecordError(self._locate_corruption(e)) from None

@@ -191,7 +191,8 @@ class Gnm(tfds.core.GeneratorBasedBuilder):
                 trajs[split].append((traj_dir, ds_dir.name, step))
         if not trajs["train"] and not trajs["val"]:
             raise ValueError(f"no trajectory folders under {root}/<dataset>/<traj>")
-        return {split: self._generate_examples(items, split) for split, items in trajs.items()}
+        # tfds cannot write an empty split: a split without trajectories (e.g. val_fraction 0) is left out.
+        return {split: self._generate_examples(items, split) for split, items in trajs.items() if items}
 
     def _generate_examples(self, items: list[tuple[Path, str, float]], split: str):
         config: GnmConfig = self.builder_config
