@@ -2,8 +2,10 @@
 
 Each example pairs an image (a bright square at a random place on a dark background) with one of a few
 instructions; the target chunk is the instruction's base trajectory bent towards the square's horizontal
-offset, so a model must read both the instruction and the image to fit it. Batch `i` of host `p` is a
-pure function of (seed, p, i), which makes the stream exactly resumable: its state is the batch index.
+offset, so a model must read both the instruction and the image to fit it. Global batch `i` is a pure
+function of (seed, i) and host `p` of `P` takes its rows [p * B / P, (p + 1) * B / P): the stream is
+exactly resumable (its state is the batch index) and the global batch does not depend on the number of
+hosts, so single- and multi-process runs can be compared step for step.
 """
 
 from __future__ import annotations
@@ -40,8 +42,9 @@ class SyntheticVLAStream:
     """Endless batches in the model-ready layout of cast_jax/data (see `make_batch`)."""
 
     def __init__(self, text_tokenizer: TextTokenizer, action_tokenizer: BinActionTokenizer, *, batch_size: int,
-                 image_size: int, max_prefix_len: int, seed: int, process_index: int = 0,
+                 image_size: int, max_prefix_len: int, seed: int, process_index: int = 0, process_count: int = 1,
                  instructions: Sequence[str] = INSTRUCTIONS):
+        """`batch_size` is the global batch; this host yields batch_size // process_count rows of it."""
         if action_tokenizer.action_dim != 2:
             raise ValueError(f"the synthetic stream makes (dx, dy) actions, not {action_tokenizer.action_dim}-d ones")
         self.text_tokenizer = text_tokenizer
@@ -50,7 +53,10 @@ class SyntheticVLAStream:
         self.image_size = image_size
         self.max_prefix_len = max_prefix_len
         self.seed = seed
-        self.process_index = process_index
+        if batch_size % process_count:
+            raise ValueError(f"batch size {batch_size} does not divide over {process_count} hosts")
+        local = batch_size // process_count
+        self.rows = slice(process_index * local, (process_index + 1) * local)
         self.instructions = tuple(instructions)
         self._prompt_ids = [text_tokenizer.encode(s) for s in self.instructions]
         self._index = 0
@@ -63,14 +69,14 @@ class SyntheticVLAStream:
 
     def __iter__(self) -> Iterator[Batch]:
         while True:
-            batch = self.make_batch(self._index)
+            batch = {k: v[self.rows] for k, v in self.make_batch(self._index).items()}
             self._index += 1
             yield batch
 
     def make_batch(self, index: int) -> Batch:
-        """Batch number `index` of this host: image uint8 [B, S, S, 3]; tokens int32, input_mask, mask_ar,
+        """Global batch number `index`: image uint8 [B, S, S, 3]; tokens int32, input_mask, mask_ar,
         loss_mask bool [B, L]; actions float32 [B, H, 2]; action_mask bool [B, H]; dataset_id, branch_id int32 [B]."""
-        rng = np.random.default_rng([self.seed, self.process_index, index])
+        rng = np.random.default_rng([self.seed, index])
         b, s, h = self.batch_size, self.image_size, self.action_tokenizer.horizon
         which = rng.integers(0, len(self.instructions), b)
         offset = rng.uniform(-1.0, 1.0, b)

@@ -171,12 +171,10 @@ class VLATask:
         }
 
     def _stream(self, batch_size: int, seed: int, process_index: int, process_count: int) -> DataStream:
-        if batch_size % process_count:
-            raise ConfigError(f"batch size {batch_size} does not divide over {process_count} hosts")
         return synthetic.SyntheticVLAStream(
-            self.text_tokenizer, self.action_tokenizer, batch_size=batch_size // process_count,
+            self.text_tokenizer, self.action_tokenizer, batch_size=batch_size,
             image_size=self.model_config.vision.image_size, max_prefix_len=self.max_prefix_len, seed=seed,
-            process_index=process_index)
+            process_index=process_index, process_count=process_count)
 
     def train_stream(self, process_index: int, process_count: int) -> DataStream:
         self.check_ready()

@@ -28,7 +28,7 @@ def config_path(name: str) -> Path:
     """configs/NAME.py for a bare name, else NAME itself as a path."""
     path = Path(name) if name.endswith(".py") or "/" in name else CONFIGS_DIR / f"{name}.py"
     if not path.is_file():
-        known = sorted(p.stem for p in CONFIGS_DIR.glob("*.py") if not p.stem.startswith("_"))
+        known = sorted(p.stem for p in CONFIGS_DIR.glob("*.py") if "def get_config" in p.read_text())
         raise ConfigError(f"unknown config {name!r}: no file {path}; known configs: {', '.join(known)}")
     return path
 

@@ -51,12 +51,11 @@ class Run:
     frozen: Any
 
 
-def build(config: ml_collections.ConfigDict, metadata: dict[str, Any] | None, devices=None) -> Run:
-    """The task, mesh, optimizer and the abstract, sharded layout of the state (nothing allocated)."""
+def build(config: ml_collections.ConfigDict, task: Task, devices=None) -> Run:
+    """The mesh, optimizer and the abstract, sharded layout of the state (nothing allocated)."""
     devices = list(jax.devices() if devices is None else devices)
     mesh = mesh_lib.make_mesh(config.mesh, devices)
     check_batch_sizes(config, len(devices), jax.process_count())
-    task = build_task(config, metadata)
     abstract_params = jax.eval_shape(task.init_params, jax.random.PRNGKey(0))
     tx = optimizer_lib.make_optimizer(config.optimizer, config.num_steps, abstract_params)
     schedule = optimizer_lib.learning_rate_schedule(config.optimizer, config.num_steps)
@@ -118,11 +117,13 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
         if len(meta["data_state"]) != jax.process_count():
             raise ConfigError(f"{config.workdir}: checkpoint {latest} was written by {len(meta['data_state'])} "
                               f"processes, this run has {jax.process_count()}; the data streams cannot be resumed")
-    run = build(config, metadata)
+    task = build_task(config, metadata)
+    # The task checks that its data and weights exist first: on a fresh machine that is what to fix first.
+    stream = task.train_stream(jax.process_index(), jax.process_count())
+    run = build(config, task)
     log(f"mesh {dict(run.mesh.shape)} over {jax.device_count()} devices ({jax.process_count()} processes); "
         f"state {_gib(per_device_bytes(run))} GiB per device")
 
-    stream = run.task.train_stream(jax.process_index(), jax.process_count())
     if meta is not None:
         stream.set_state(meta["data_state"][jax.process_index()])
     batches: Iterator[Batch] = iter(stream)

@@ -1,0 +1,28 @@
+"""Manipulation VLA (the paper's Bridge run): PaliGemma 3B-224 + 512 action bins, batch 512, 60k steps.
+
+The manipulation atomic policy outputs non-chunked Cartesian deltas, so the chunk is one step of the 7-d
+Bridge action (xyz, rpy deltas and the gripper), normalized by dataset bounds.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from configs import common
+
+
+def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
+    c = common.trainer_config(task="cast_jax.tasks.vla.VLATask", num_steps=60_000, batch_size=512, lr=1e-4)
+    common.paligemma_fields(c, num_bins=512, horizon=1, action_dim=7)
+    c.mesh.data = -1
+    c.mesh.fsdp = 8  # the paper trained on 8 x H200
+
+    c.data = ml_collections.ConfigDict()
+    c.data.source = "rlds"
+    c.data.data_dir = ""
+    c.data.datasets = "bridge"
+    c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 1.0, "atomic": 0.0})
+    c.data.shuffle_buffer = 50_000
+    if variant:
+        raise ValueError(f"configs/manip.py: unknown variant {variant!r}; it has none")
+    return c
