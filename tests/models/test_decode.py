@@ -1,0 +1,71 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cast_jax.models import decode
+from cast_jax.models import paligemma as pg
+from cast_jax.tokenizers import vocab
+from tests.models.conftest import HEAD_LAYOUTS, init, random_inputs, tiny_config
+
+
+def _scaled(params):
+    # With a tied embedding, a near-identity random network predicts its input token over and over; a
+    # stronger MLP branch gives varied, context-dependent outputs that make the comparisons informative.
+    layers = params["llm"]["layers"]
+    mlp = {**layers["mlp"], "linear": layers["mlp"]["linear"] * 8.0}
+    return {**params, "llm": {**params["llm"], "layers": {**layers, "mlp": mlp}}}
+
+
+def _setup(layout):
+    config = tiny_config(**layout)
+    image, tokens, input_mask, _ = random_inputs(3, 7, seed=1)
+    return pg.PaliGemma(config), _scaled(init(config)), image, tokens, input_mask, jnp.zeros_like(input_mask)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return _setup(HEAD_LAYOUTS["gqa"])
+
+
+def test_cached_greedy_equals_full_recomputation(layout):
+    model, params, image, tokens, input_mask, mask_ar = _setup(layout)
+    cached = decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=12)
+    full = decode.generate_uncached(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=12)
+    np.testing.assert_array_equal(cached, full)
+    assert len(np.unique(np.asarray(cached))) > 3  # not a degenerate constant output
+
+
+def test_cached_sampling_equals_full_recomputation(setup):
+    model, params, image, tokens, input_mask, mask_ar = setup
+    kw = dict(max_new_tokens=10, temperature=0.8, rng=jax.random.key(7))
+    a = decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw)
+    b = decode.generate_uncached(model, params, image, tokens, input_mask, mask_ar, **kw)
+    np.testing.assert_array_equal(a, b)
+    c = decode.generate(model, params, image, tokens, input_mask, mask_ar, **{**kw, "rng": jax.random.key(8)})
+    assert not np.array_equal(a, c)
+
+
+def test_each_prompt_decodes_as_if_alone(setup):
+    model, params, image, tokens, input_mask, mask_ar = setup
+    batch = decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=8)
+    n = int(input_mask[2].sum())  # the shortest prompt, unpadded
+    alone = decode.generate(model, params, image[2:], tokens[2:, :n], input_mask[2:, :n], mask_ar[2:, :n],
+                            max_new_tokens=8)
+    np.testing.assert_array_equal(batch[2:], alone)
+
+
+def test_after_eos_only_padding():
+    config = tiny_config()
+    model, params = pg.PaliGemma(config), init(config)
+    image, tokens, input_mask, _ = random_inputs(2, 5)
+    only_eos = jnp.zeros(config.vocab_size, bool).at[vocab.EOS_ID].set(True)
+    out = decode.generate(model, params, image, tokens, input_mask, jnp.zeros_like(input_mask), max_new_tokens=4,
+                          logits_mask=only_eos)
+    np.testing.assert_array_equal(out, [[vocab.EOS_ID, 0, 0, 0]] * 2)
+
+
+def test_sampling_without_key_is_an_error(setup):
+    model, params, image, tokens, input_mask, mask_ar = setup
+    with pytest.raises(ValueError, match="rng"):
+        decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=2, temperature=1.0)
