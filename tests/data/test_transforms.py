@@ -1,0 +1,229 @@
+"""Unit tests of the pure transforms: targets, frame masks, instruction sampling, windows, statistics, batches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import tensorflow as tf
+from data_helpers import hand_targets
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cast_jax.data import statistics, trajectory
+from cast_jax.data.batches import PromptEncoder, TokenizerSpec, make_model_inputs
+from cast_jax.data.config import Normalization, TrajectoryConfig
+from cast_jax.tokenizers import BinActionTokenizer, VocabLayout
+
+FAST = settings(max_examples=25, deadline=None)
+
+
+@FAST
+@given(n=st.integers(2, 20), horizon=st.integers(1, 9), seed=st.integers(0, 2**16), spacing=st.floats(0.05, 1.0))
+def test_navigation_targets_match_hand_computation(n, horizon, seed, spacing):
+    rng = np.random.default_rng(seed)
+    positions = rng.normal(0, 3, (n, 2))
+    yaws = rng.uniform(-np.pi, np.pi, n)
+    targets, mask = trajectory.navigation_targets(tf.constant(positions, tf.float32), tf.constant(yaws, tf.float32),
+                                                  tf.constant(spacing), horizon)
+    for t in range(n):
+        want, want_mask = hand_targets(positions.astype(np.float32), yaws.astype(np.float32), t, horizon, spacing)
+        np.testing.assert_array_equal(mask[t], want_mask)
+        np.testing.assert_allclose(targets[t], want, atol=1e-4 / spacing)
+
+
+def test_navigation_targets_frame_convention():
+    """Driving forward along +y while facing +y is (+1, 0); a step to the robot's left is (0, +1)."""
+    positions = tf.constant([[0.0, 0.0], [0.0, 0.2], [-0.2, 0.2]])
+    yaws = tf.constant([np.pi / 2, np.pi / 2, np.pi / 2])
+    targets, mask = trajectory.navigation_targets(positions, yaws, tf.constant(0.2), 2)
+    np.testing.assert_allclose(targets[0], [[1, 0], [0, 1]], atol=1e-6)
+    np.testing.assert_array_equal(mask, [[True, True], [True, False], [False, False]])
+
+
+@FAST
+@given(n=st.integers(1, 15), horizon=st.integers(1, 6))
+def test_per_step_targets(n, horizon):
+    action = np.arange(n * 3, dtype=np.float32).reshape(n, 3)
+    targets, mask = trajectory.per_step_targets(tf.constant(action), horizon)
+    for t in range(n):
+        for k in range(horizon):
+            assert bool(mask[t, k]) == (t + k < n)
+            np.testing.assert_array_equal(targets[t, k], action[t + k] if t + k < n else 0)
+
+
+@FAST
+@given(b=st.integers(0, 10), future=st.integers(1, 10), label_frames=st.one_of(st.none(), st.integers(0, 12)))
+def test_counterfactual_rule(b, future, label_frames):
+    n = b + 1 + future
+    observed = tf.constant(np.arange(n) <= b)
+    _, mask = trajectory.per_step_targets(tf.zeros([n, 2]), 4)
+    cfg = TrajectoryConfig(horizon=4, counterfactual_label_frames=label_frames)
+    got = np.flatnonzero(trajectory.train_frame_mask(observed, mask, tf.constant(b), cfg).numpy())
+    first = 0 if label_frames is None else max(0, b - label_frames)
+    np.testing.assert_array_equal(got, np.arange(first, b + 1))  # b itself always trains, nothing after it
+
+
+def test_frames_without_targets_never_train():
+    _, mask = trajectory.per_step_targets(tf.zeros([5, 2]), 3)
+    m = trajectory.train_frame_mask(tf.ones([5], tf.bool), mask, tf.constant(-1), TrajectoryConfig(horizon=3))
+    np.testing.assert_array_equal(m, [True] * 5)  # per-step: the last action is real
+    full = TrajectoryConfig(horizon=3, require_full_chunk=True)
+    np.testing.assert_array_equal(trajectory.train_frame_mask(tf.ones([5], tf.bool), mask, tf.constant(-1), full),
+                                  [True, True, True, False, False])
+
+
+@settings(max_examples=15, deadline=None)
+@given(k=st.integers(1, 5), empties=st.lists(st.integers(0, 5), max_size=3), seed=st.integers(0, 1000))
+def test_instruction_sampling_is_uniform_over_non_empty(k, empties, seed):
+    labels = [f"label {i}" for i in range(k)]
+    for pos in empties:
+        labels.insert(min(pos, len(labels)), "" if pos % 2 else "  ")
+    n = 4000
+    chosen, ok = trajectory.sample_instructions(tf.constant(labels), tf.constant(n), tf.constant([seed, 7], tf.int64))
+    assert bool(ok)
+    counts = {s: int(np.sum(chosen.numpy() == s.encode())) for s in set(labels)}
+    assert all(counts[s] == 0 for s in labels if not s.strip())
+    for s in labels:
+        if s.strip():  # each candidate within 5 sigma of n / k (first and last included: no off-by-one)
+            assert abs(counts[s] - n / k) < 5 * np.sqrt(n * (1 / k) * (1 - 1 / k)) + 1
+    again, _ = trajectory.sample_instructions(tf.constant(labels), tf.constant(n), tf.constant([seed, 7], tf.int64))
+    np.testing.assert_array_equal(chosen, again)  # seeded
+
+
+def test_instruction_sampling_without_candidates():
+    chosen, ok = trajectory.sample_instructions(tf.constant(["", " "]), tf.constant(3), tf.constant([0, 0], tf.int64))
+    assert not bool(ok) and list(chosen.numpy()) == [b""] * 3
+
+
+@FAST
+@given(n=st.integers(1, 30), cap=st.integers(1, 10), seed=st.integers(0, 100))
+def test_subsampling_keeps_at_most_cap_of_the_allowed_frames(n, cap, seed):
+    rng = np.random.default_rng(seed)
+    allowed = rng.random(n) < 0.7
+    kept = trajectory.subsample_frames(tf.constant(allowed), cap, tf.constant([seed, 1], tf.int64)).numpy()
+    assert kept.sum() == min(cap, allowed.sum()) and not (kept & ~allowed).any()
+
+
+def test_observation_window():
+    observed = tf.constant([True, True, True, False])
+    images, mask = trajectory.observation_window(tf.constant(["a", "b", "c", ""]), observed, 3)
+    np.testing.assert_array_equal(images[2], [b"a", b"b", b"c"])
+    np.testing.assert_array_equal(mask[0], [False, False, True])
+    np.testing.assert_array_equal(mask[3], [True, True, False])
+
+
+# --- statistics ------------------------------------------------------------------------------------
+
+
+def _chunks(values: np.ndarray, mask: np.ndarray, split: int):
+    yield 0, values[:split], mask[:split]
+    yield 1, values[split:], mask[split:]
+
+
+def test_statistics_are_exact_below_the_reservoir():
+    rng = np.random.default_rng(0)
+    values = rng.normal([1.0, -2.0, 0.5], [0.5, 2.0, 0.0], (300, 4, 3))
+    mask = rng.random((300, 4)) < 0.8
+    st_ = statistics.compute_statistics(_chunks(values, mask, 120), dim=3, source_labels=["a", "b"])
+    flat = values[mask]
+    np.testing.assert_allclose(st_.mean, flat.mean(0), atol=1e-12)
+    np.testing.assert_allclose(st_.std, flat.std(0), atol=1e-12)
+    np.testing.assert_allclose(st_.p01, np.quantile(flat, 0.01, axis=0))
+    np.testing.assert_allclose(st_.p99, np.quantile(flat, 0.99, axis=0))
+    np.testing.assert_array_equal(st_.min, flat.min(0))
+    assert st_.count == mask.sum() and st_.frames_per_source == {"a": 120, "b": 180}
+    center, scale = statistics.affine_params(st_, Normalization.BOUNDS)
+    clipped = (np.abs((flat - center) / scale) > 1).mean(0)
+    np.testing.assert_allclose(st_.clip_fraction["bounds"], clipped)
+    # Dimension 2 is constant: it is centred, never divided by ~0.
+    assert statistics.degenerate_dims(st_, Normalization.NORMAL).tolist() == [False, False, True]
+    assert scale[2] == 1.0
+    np.testing.assert_allclose(statistics.normalize(flat, center, scale)[:, 2], 0, atol=1e-12)
+
+
+def test_statistics_reservoir_estimates_quantiles_of_large_data():
+    rng = np.random.default_rng(1)
+    values = rng.uniform(0, 1, (20000, 2, 1))
+    st_ = statistics.compute_statistics(_chunks(values, np.ones((20000, 2), bool), 5000), dim=1,
+                                        source_labels=["a", "b"], reservoir_size=4000)
+    assert abs(st_.p01[0] - 0.01) < 0.006 and abs(st_.p99[0] - 0.99) < 0.006
+    np.testing.assert_allclose(st_.mean, values.mean(), atol=1e-12)  # moments stay exact
+
+
+def test_unnormalized_dims_and_round_trip():
+    rng = np.random.default_rng(2)
+    values = rng.normal(3, 2, (50, 2, 3))
+    st_ = statistics.compute_statistics(_chunks(values, np.ones((50, 2), bool), 10), dim=3, source_labels=["a", "b"])
+    center, scale = statistics.affine_params(st_, Normalization.NORMAL, unnormalized_dims=[2])
+    assert center[2] == 0 and scale[2] == 1
+    x = values.reshape(-1, 3)
+    np.testing.assert_allclose(statistics.unnormalize(statistics.normalize(x, center, scale), center, scale), x,
+                               atol=1e-5)
+    back = statistics.ActionStatistics.from_json(st_.to_json())
+    np.testing.assert_array_equal(back.p99, st_.p99)
+
+
+def test_statistics_cache_key_follows_content_and_transform(branch_data, tmp_path):
+    import shutil
+
+    from data_helpers import cast_source, pipeline_config
+
+    from cast_jax.data.pipeline import DataPipeline
+
+    moved = tmp_path / "moved"
+    shutil.copytree(branch_data.data_dir, moved)
+    a = DataPipeline(pipeline_config([cast_source(branch_data.data_dir)], tmp_path), train=False)
+    b = DataPipeline(pipeline_config([cast_source(moved)], tmp_path), train=False)
+    assert a.statistics["cast_sim"].key == b.statistics["cast_sim"].key  # moving files keeps the cache
+    assert len(list((tmp_path / "stats").glob("*.json"))) == 1
+    c = DataPipeline(pipeline_config([cast_source(moved)], tmp_path, trajectory=TrajectoryConfig(horizon=4)),
+                     train=False)
+    assert c.statistics["cast_sim"].key != a.statistics["cast_sim"].key  # a new transform recomputes
+
+
+# --- batches ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def encoder(spm_model_path):
+    layout = VocabLayout(base_size=512, num_action_tokens=32)
+    return PromptEncoder(TokenizerSpec(spm_model_path, BinActionTokenizer(32, 3, 2, layout.first_action_id),
+                                       max_prefix_len=16))
+
+
+def test_model_inputs_layout_and_loss_mask(encoder):
+    images = np.zeros((2, 8, 8, 3), np.uint8)
+    actions = np.array([[[-1, 0], [0.5, 1], [0, 0]], [[0.1, 0.2], [0.3, 0.4], [0.9, -0.9]]], np.float32)
+    action_mask = np.array([[True, True, False], [True, True, True]])
+    out = make_model_inputs(images, ["move along the wall", b"turn left"], actions, encoder=encoder,
+                            action_mask=action_mask, dataset_id=np.array([0, 1]), branch_id=np.array([1, 0]))
+    assert out["tokens"].shape == (2, 16 + 7) and out["tokens"].dtype == np.int32
+    for i in range(2):
+        prompt = encoder(["move along the wall", "turn left"][i])
+        p = len(prompt) + 2
+        np.testing.assert_array_equal(out["tokens"][i, :p], [2, *prompt, encoder.text.newline_id])
+        np.testing.assert_array_equal(out["tokens"][i, p : p + 6], encoder.spec.action.encode(actions[i]))
+        assert out["tokens"][i, p + 6] == 1  # EOS
+        np.testing.assert_array_equal(out["mask_ar"][i], (np.arange(23) >= p) & (np.arange(23) < p + 7))
+        want_loss = np.zeros(23, bool)
+        want_loss[p : p + 6] = np.repeat(action_mask[i], 2)
+        want_loss[p + 6] = True
+        np.testing.assert_array_equal(out["loss_mask"][i], want_loss)
+        assert out["input_mask"][i].sum() == p + 7
+    assert out["dataset_id"].dtype == np.int32 and out["branch_id"].tolist() == [1, 0]
+
+
+def test_serving_lays_out_only_the_prefix(encoder):
+    out = make_model_inputs(np.zeros((1, 8, 8, 3), np.uint8), ["go"], None, encoder=encoder)
+    assert out["tokens"].shape == (1, 16) and not out["mask_ar"].any() and "actions" not in out
+    train = make_model_inputs(np.zeros((1, 8, 8, 3), np.uint8), ["go"], np.zeros((1, 3, 2), np.float32),
+                              encoder=encoder)
+    np.testing.assert_array_equal(out["tokens"][0], train["tokens"][0, :16] * train["input_mask"][0, :16]
+                                  * ~train["mask_ar"][0, :16])
+
+
+def test_model_inputs_reject_bad_shapes(encoder):
+    with pytest.raises(ValueError, match="uint8"):
+        make_model_inputs(np.zeros((1, 8, 8, 3), np.float32), ["go"], None, encoder=encoder)
+    with pytest.raises(ValueError, match="actions shape"):
+        make_model_inputs(np.zeros((1, 8, 8, 3), np.uint8), ["go"], np.zeros((1, 4, 2)), encoder=encoder)
