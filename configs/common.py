@@ -83,6 +83,7 @@ def paligemma_fields(c: ml_collections.ConfigDict, *, num_bins: int, horizon: in
     c.tokenizer = ml_collections.ConfigDict()
     c.tokenizer.path = ""  # the Gemma sentencepiece model (paligemma_tokenizer.model)
     c.tokenizer.train_vocab_size = 0  # > 0: train a small one on the instructions instead (tests, demo)
+    c.tokenizer.train_corpus = ""  # for that: a file of instructions, one per line ("" = the synthetic stream's)
     c.max_prefix_len = 48  # BOS + instruction + "\n"
 
 
@@ -98,3 +99,20 @@ def tiny_model(c: ml_collections.ConfigDict, image_size: int = 28) -> None:
         {"width": 32, "depth": 1, "mlp_dim": 64, "num_heads": 2, "num_kv_heads": 1, "head_dim": 16})
     c.tokenizer.train_vocab_size = 300
     c.max_prefix_len = 12
+
+
+def data_fields(c: ml_collections.ConfigDict, *, datasets: str, branch_weights: dict[str, float],
+                metres_per_unit: float) -> None:
+    """The input pipeline's fields (cast_jax/data via cast_jax/tasks/pipeline_stream.py)."""
+    c.data = ml_collections.ConfigDict()
+    c.data.source = "rlds"  # "rlds" (cast_jax/data) or "synthetic" (cast_jax/tasks/synthetic.py)
+    c.data.data_dir = ""  # TFDS folder holding the built datasets (local or gs://)
+    c.data.datasets = datasets  # comma-separated RLDS dataset names under data_dir
+    c.data.branch_weights = ml_collections.ConfigDict(branch_weights)  # one source per branch with weight > 0
+    c.data.train_split = "train"
+    c.data.eval_split = "val"
+    c.data.normalization = "bounds"  # "none" | "normal" | "bounds" (cast_jax.data.config.Normalization)
+    c.data.augment = True
+    c.data.shuffle_buffer = 50_000
+    c.data.num_threads = 8
+    c.data.metres_per_unit = metres_per_unit  # raw action unit in metres, for the metric errors

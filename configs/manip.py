@@ -17,12 +17,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.mesh.data = -1
     c.mesh.fsdp = 8  # the paper trained on 8 x H200
 
-    c.data = ml_collections.ConfigDict()
-    c.data.source = "rlds"
-    c.data.data_dir = ""
-    c.data.datasets = "bridge"
-    c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 1.0, "atomic": 0.0})
-    c.data.shuffle_buffer = 50_000
+    common.data_fields(c, datasets="bridge", branch_weights={"hindsight": 1.0, "counterfactual": 1.0, "atomic": 0.0},
+                       metres_per_unit=1.0)  # Bridge actions are already metric deltas
     if variant:
         raise ValueError(f"configs/manip.py: unknown variant {variant!r}; it has none")
     return c

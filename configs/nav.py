@@ -26,12 +26,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.mesh.data = -1
     c.mesh.fsdp = 8
 
-    c.data = ml_collections.ConfigDict()
-    c.data.source = "rlds"  # "rlds" (cast_jax/data) or "synthetic" (cast_jax/tasks/synthetic.py)
-    c.data.data_dir = ""  # TFDS folder holding the built datasets
-    c.data.datasets = "gnm"  # comma-separated RLDS dataset names under data_dir
-    c.data.branch_weights = ml_collections.ConfigDict(CAST_MIXTURE)
-    c.data.shuffle_buffer = 50_000
+    # Navigation targets are per-step deltas in waypoint-spacing units (about 0.25 m for GNM data).
+    common.data_fields(c, datasets="gnm", branch_weights=CAST_MIXTURE, metres_per_unit=0.25)
 
     if variant in (None, ""):
         return c

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+from etils import epath
 
 from cast_jax.data.schema import BRANCH_NAMES
 from cast_jax.models import decode
@@ -101,12 +102,14 @@ class VLATask:
                                                        first_token_id=vocab.first_action_id, low=a.low, high=a.high)
             self.max_prefix_len = config.max_prefix_len
             self.norm = DatasetNorm.from_list(synthetic.dataset_metadata())
+            self.statistics = None  # the pipeline's, once train_stream has built it
         else:
             self._tokenizer_bytes = base64.b64decode(metadata["tokenizer"]["model_b64"])
             self.model_config = PaliGemmaConfig.from_dict(metadata["model"])
             self.action_tokenizer = BinActionTokenizer.from_dict(metadata["action_tokenizer"])
             self.max_prefix_len = metadata["max_prefix_len"]
             self.norm = DatasetNorm.from_list(metadata["datasets"])
+            self.statistics = metadata.get("statistics")
         self.model = PaliGemma(self.model_config)
         self.suffix_len = self.action_tokenizer.num_tokens + 1  # action tokens + EOS
 
@@ -124,13 +127,19 @@ class VLATask:
             missing.append("--config.data.data_dir=/path/to/tensorflow_datasets (built with `tfds build`)")
         if missing:
             raise ConfigError("this config needs:\n  " + "\n  ".join(missing) + f"\n{DEMO_HINT}")
-        if c.data.source != "synthetic":
-            raise ConfigError(f"config.data.source={c.data.source!r}: expected 'synthetic'")
+        if c.data.source not in ("synthetic", "rlds"):
+            raise ConfigError(f"config.data.source={c.data.source!r}: expected 'synthetic' or 'rlds'")
         self.text_tokenizer  # noqa: B018  (loads and checks the tokenizer file)
 
     def _trained_tokenizer(self) -> bytes:
         """A small sentencepiece model trained on the instructions, cached by corpus and size."""
-        corpus = list(synthetic.INSTRUCTIONS) * 20
+        corpus_file = self.config.tokenizer.train_corpus
+        if corpus_file:
+            if not Path(corpus_file).is_file():
+                raise ConfigError(f"config.tokenizer.train_corpus={corpus_file!r}: no such file")
+            corpus = [line for line in Path(corpus_file).read_text().splitlines() if line.strip()]
+        else:
+            corpus = list(synthetic.INSTRUCTIONS) * 20
         size = self.config.tokenizer.train_vocab_size
         key = _sha256("\n".join(corpus).encode() + str(size).encode())[:16]
         path = Path(self.config.cache_dir).expanduser() / "tokenizers" / f"{key}.model"
@@ -166,30 +175,65 @@ class VLATask:
             "action_tokenizer": self.action_tokenizer.to_dict(),
             "max_prefix_len": self.max_prefix_len,
             "datasets": self.norm.to_list(),
+            "statistics": self.statistics,
             "tokenizer": {"model_b64": base64.b64encode(self._tokenizer_bytes).decode(),
                           "sha256": _sha256(self._tokenizer_bytes)},
         }
 
-    def _stream(self, batch_size: int, seed: int, process_index: int, process_count: int) -> DataStream:
-        return synthetic.SyntheticVLAStream(
-            self.text_tokenizer, self.action_tokenizer, batch_size=batch_size,
-            image_size=self.model_config.vision.image_size, max_prefix_len=self.max_prefix_len, seed=seed,
-            process_index=process_index, process_count=process_count)
+    def _stream(self, split: str, batch_size: int, seed: int, process_index: int, process_count: int,
+                train: bool) -> DataStream:
+        if self.config.data.source == "synthetic":
+            return synthetic.SyntheticVLAStream(
+                self.text_tokenizer, self.action_tokenizer, batch_size=batch_size,
+                image_size=self.model_config.vision.image_size, max_prefix_len=self.max_prefix_len, seed=seed,
+                process_index=process_index, process_count=process_count)
+        from cast_jax.data.pipeline import DataPipeline
+        from cast_jax.tasks import pipeline_stream
+
+        c = self.config
+        spec = pipeline_stream.tokenizer_spec(str(self.text_tokenizer.model_path), self.action_tokenizer,
+                                              self.max_prefix_len)
+        pipeline_config = pipeline_stream.pipeline_config(
+            c, split=split, batch_size=batch_size // process_count, image_size=self.model_config.vision.image_size,
+            horizon=self.action_tokenizer.horizon)
+        pipeline = DataPipeline(pipeline_config, tokenizer=spec, process_index=process_index,
+                                process_count=process_count, train=train,
+                                statistics=(self.statistics or {}).get("groups"))
+        if train:
+            self.statistics = pipeline.statistics_json()
+            self.norm = DatasetNorm.from_list(pipeline_stream.normalization_entries(pipeline, c.data.metres_per_unit))
+        state_dir = str(epath.Path(c.workdir) / "data_state") if train else None
+        return pipeline_stream.PipelineStream(pipeline, state_dir, keep=c.checkpoint.keep, drop_partial=not train)
 
     def train_stream(self, process_index: int, process_count: int) -> DataStream:
         self.check_ready()
-        return self._stream(self.config.batch_size, self.config.seed, process_index, process_count)
+        return self._stream(self.config.data.train_split, self.config.batch_size, self.config.seed, process_index,
+                            process_count, train=True)
 
     def eval_stream(self, process_index: int, process_count: int) -> DataStream | None:
-        return self._stream(self.config.eval.batch_size, self.config.seed + 1_000_003, process_index, process_count)
+        return self._stream(self.config.data.eval_split, self.config.eval.batch_size, self.config.seed + 1_000_003,
+                            process_index, process_count, train=False)
 
     def init_params(self, rng: jax.Array) -> Params:
         return init_paligemma(self.model_config, rng)
 
     def load_pretrained(self, params: Params) -> Params:
+        """Weights from a big_vision .npz or an HF directory, checked strictly against the model config (every
+        key, every shape); new action-token rows are initialized from the pretrained rows' statistics. Each
+        host reads the file and places only its own shards."""
         if not self.config.init_from:
             return params
-        raise ConfigError(f"config.init_from={self.config.init_from!r}: loading pretrained weights is not wired yet")
+        from cast_jax.weights import load_params
+
+        loaded, checkpoint = load_params(self.config.init_from, self.model_config)
+        for note in checkpoint.notes:
+            print(f"init_from {self.config.init_from}: {note}", flush=True)
+
+        def place(current: jax.Array, value: np.ndarray) -> jax.Array:
+            value = np.asarray(value, current.dtype)
+            return jax.make_array_from_callback(current.shape, current.sharding, lambda index: value[index])
+
+        return jax.tree.map(place, params, loaded)
 
     def tokens_per_example(self) -> int:
         return self.model_config.vision.num_patches + self.max_prefix_len + self.suffix_len
@@ -267,7 +311,7 @@ class VLATask:
         return {"tokens": jnp.where(keep, batch["tokens"], 0), "input_mask": keep, "mask_ar": jnp.zeros_like(keep)}
 
     def action_logits_mask(self) -> np.ndarray:
-        """bool [V]: the tokens greedy decoding may emit (action bins and EOS)."""
+        """bool [V]: the tokens greedy decoding may emit: the action bins (a chunk has a fixed length)."""
         mask = np.zeros(self.model_config.vocab_size, bool)
         first = self.action_tokenizer.first_token_id
         mask[first:first + self.action_tokenizer.num_bins] = True
@@ -299,16 +343,19 @@ class VLAPolicy:
         return self.task._generate(params, image, {"tokens": tokens, "input_mask": input_mask, "mask_ar": mask_ar})
 
     def preprocess_image(self, image: np.ndarray) -> np.ndarray:
-        """uint8 [H, W, 3] -> uint8 [S, S, 3] at the model's resolution."""
-        size = self.task.model_config.vision.image_size
+        """uint8 [H, W, 3] -> uint8 [S, S, 3] at the model's resolution, resized by the input pipeline's own
+        decode/resize op (losslessly encoded first), so serving sees what training saw."""
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
             raise ValueError(f"expected a uint8 [H, W, 3] image, got {image.dtype} {image.shape}")
-        if image.shape[:2] != (size, size):
-            from PIL import Image
+        size = self.task.model_config.vision.image_size
+        if image.shape[:2] == (size, size):
+            return image
+        import tensorflow as tf
 
-            image = np.asarray(Image.fromarray(image).resize((size, size), Image.BILINEAR))
-        return image
+        from cast_jax.data.frames import decode_resize
+
+        return decode_resize(tf.io.encode_png(image), tf.constant(True), (size, size)).numpy()
 
     def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
         """The greedy action tokens int32 [H*D] (what `act` decodes)."""

@@ -1,0 +1,69 @@
+"""Exports a trained VLA run as a transformers-loadable PaliGemma directory.
+
+    python -m cast_jax.export_hf --workdir=W [--step=N] --out=DIR [--dtype=bfloat16] [--push_to_hub=USER/REPO]
+
+DIR gets config.json, model*.safetensors, the tokenizer files (with <image> and the action tokens),
+action_tokenizer.json (the bin layout), dataset_statistics.json (how to un-normalize each dataset's actions)
+and cast_jax_run.json (the run's config and step). Loading needs only transformers; generation must pass
+token_type_ids (0 for the image and prompt) so that the prefix is bidirectional, as in training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from cast_jax.policy import load_checkpoint
+from cast_jax.tasks.vla import VLATask
+
+
+def export(workdir: str, out: str, step: int | None = None, dtype: str | None = None) -> Path:
+    """Writes the HF directory for `step` (default: latest) of the run in `workdir`; returns its path."""
+    from cast_jax.weights import save_hf
+
+    checkpoint = load_checkpoint(workdir, step)
+    task = checkpoint.task
+    if not isinstance(task, VLATask):
+        raise ValueError(f"{workdir}: only PaliGemma VLA runs export to Hugging Face, not {checkpoint.config.task}")
+    dst = save_hf(checkpoint.params, task.model_config, out, dtype=dtype, tokenizer=task.text_tokenizer.model_path,
+                  action_tokenizer=task.action_tokenizer, progress=True)
+    (dst / "dataset_statistics.json").write_text(json.dumps(
+        {"datasets": task.norm.to_list(),
+         "convention": "raw = normalized * scale + offset (per action dimension); metres = raw * waypoint_spacing"},
+        indent=2) + "\n")
+    run = {"step": checkpoint.step, "max_prefix_len": task.max_prefix_len, "config": checkpoint.config.to_dict()}
+    (dst / "cast_jax_run.json").write_text(json.dumps(run, indent=2, default=str) + "\n")
+    return dst
+
+
+def push_to_hub(directory: Path, repo: str) -> None:
+    try:
+        import huggingface_hub
+    except ImportError as e:
+        raise SystemExit("--push_to_hub needs the huggingface_hub package (`pip install huggingface_hub`)") from e
+    if huggingface_hub.get_token() is None:
+        raise SystemExit("--push_to_hub needs Hugging Face credentials: run `huggingface-cli login` first")
+    huggingface_hub.create_repo(repo, exist_ok=True)
+    huggingface_hub.upload_folder(folder_path=str(directory), repo_id=repo)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m cast_jax.export_hf", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--workdir", required=True, help="the training run's workdir")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    parser.add_argument("--dtype", default=None, help="stored dtype, e.g. bfloat16 (default: as trained)")
+    parser.add_argument("--push_to_hub", default="", help="also upload to this Hugging Face repo")
+    args = parser.parse_args(argv)
+    dst = export(args.workdir, args.out, args.step, args.dtype)
+    print(f"wrote {dst}")
+    if args.push_to_hub:
+        push_to_hub(dst, args.push_to_hub)
+        print(f"pushed to https://huggingface.co/{args.push_to_hub}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""The input pipeline (cast_jax/data) as a trainer `DataStream`, and its build from a run's config.
+
+Stream position: the tf.data iterator (shuffle buffers included) is written with tf.train.Checkpoint to
+``<workdir>/data_state/process_<i>/batch_<n>`` when the trainer asks for the state, and the JSON state
+names that file. The newest `keep` files are kept (the checkpoint manager's keep-last count); a checkpoint
+kept for longer (keep_every) whose stream file was pruned resumes with a fresh stream and says so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import ml_collections
+import numpy as np
+from etils import epath
+
+from cast_jax.data.batches import TokenizerSpec
+from cast_jax.data.config import DataSource, FrameConfig, Normalization, PipelineConfig, TrajectoryConfig
+from cast_jax.data.pipeline import DataPipeline
+from cast_jax.tasks.base import Batch
+
+
+def pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size: int, image_size: int,
+                    horizon: int) -> PipelineConfig:
+    """One source per (dataset, branch with weight > 0); all branches of a dataset share its statistics."""
+    d = config.data
+    sources = []
+    for name in [n.strip() for n in d.datasets.split(",") if n.strip()]:
+        for branch, weight in d.branch_weights.items():
+            if weight > 0:
+                sources.append(DataSource(name=name, data_dir=d.data_dir, split=split, branches=(branch,),
+                                          weight=weight, stats_group=name, label=f"{name}/{branch}",
+                                          allow_short_episodes=branch == "atomic"))
+    return PipelineConfig(
+        sources=tuple(sources),
+        trajectory=TrajectoryConfig(horizon=horizon),
+        frames=FrameConfig(image_size=(image_size, image_size), augment=d.augment and split == d.train_split),
+        batch_size=batch_size,
+        normalization=Normalization(d.normalization),
+        clip_actions=True,
+        shuffle_buffer=d.shuffle_buffer,
+        num_threads=d.num_threads,
+        seed=config.seed,
+        statistics_dir=str(epath.Path(config.cache_dir).expanduser() / "statistics"),
+    )
+
+
+class PipelineStream:
+    """A DataPipeline whose position survives restarts (see the module docstring)."""
+
+    def __init__(self, pipeline: DataPipeline, state_dir: str | None, keep: int, drop_partial: bool = False):
+        self.pipeline = pipeline
+        self.state_dir = epath.Path(state_dir) / f"process_{pipeline.process_index}" if state_dir else None
+        self.keep = keep
+        self.drop_partial = drop_partial
+        self._count = 0
+
+    def __iter__(self) -> Iterator[Batch]:
+        for batch in self.pipeline:
+            if self.drop_partial and len(batch["image"]) != self.pipeline.config.batch_size:
+                return  # the held-out split's last, short batch would not divide over the devices
+            self._count += 1
+            yield {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype != object}
+
+    def get_state(self) -> dict[str, Any]:
+        if self.state_dir is None:
+            raise ValueError("this stream was built without a state folder; it cannot be resumed")
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        path = self.pipeline.save_state(str(self.state_dir / f"batch_{self._count}"))
+        self._prune()
+        return {"batches": self._count, "tf_checkpoint": path}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        path = state["tf_checkpoint"]
+        if not epath.Path(path + ".index").exists():
+            print(f"data stream state {path} was pruned; this host's stream starts afresh", flush=True)
+            return
+        self.pipeline.restore_state(path)
+        self._count = int(state["batches"])
+
+    def _prune(self) -> None:
+        files = sorted(self.state_dir.glob("batch_*.index"), key=lambda p: int(p.name[len("batch_"):-len(".index")]))
+        for index in files[:-self.keep]:
+            prefix = index.name[: -len(".index")]
+            for f in self.state_dir.glob(prefix + "*"):
+                f.unlink()
+
+
+def normalization_entries(pipeline: DataPipeline, metres_per_unit: float) -> list[dict[str, Any]]:
+    """Per-source (dataset_id) affine maps in the VLA's metadata format."""
+    out = []
+    for i, name in enumerate(pipeline.dataset_names):
+        center, scale = pipeline.normalization(i)
+        out.append({"name": name, "offset": np.asarray(center).tolist(), "scale": np.asarray(scale).tolist(),
+                    "waypoint_spacing": metres_per_unit})
+    return out
+
+
+def tokenizer_spec(spm_path: str, action, max_prefix_len: int) -> TokenizerSpec:
+    return TokenizerSpec(spm_model_path=spm_path, action=action, max_prefix_len=max_prefix_len)

@@ -1,0 +1,87 @@
+"""A trained tiny run used later: policy.load, the synthetic-world evaluator's hook, and the HF export."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cast_jax import policy as policy_lib
+from cast_jax.tasks import synthetic
+
+INSTRUCTIONS = ["turn left", "go forward", "stop"]
+
+
+def _images() -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    return [rng.integers(0, 255, (28, 28, 3), dtype=np.uint8), np.full((40, 30, 3), 200, np.uint8)]
+
+
+@pytest.fixture(scope="module")
+def policy(reference_run):
+    return policy_lib.load(reference_run)
+
+
+def test_act_returns_the_unnormalized_chunk(policy):
+    for image in _images():
+        chunk = policy.act(image, "turn left")
+        assert chunk.shape == (8, 2) and chunk.dtype == np.float32 and np.isfinite(chunk).all()
+    # The synthetic datasets' normalization is the identity: the chunk is the decoded bin centres.
+    tokens = policy.act_tokens(_images()[0], "turn left")
+    expected, valid = policy.task.action_tokenizer.decode(tokens)
+    assert valid.all()
+    np.testing.assert_allclose(policy.act(_images()[0], "turn left"), expected)
+
+
+def test_load_picks_a_step_and_rejects_missing_ones(reference_run):
+    assert policy_lib.load_checkpoint(reference_run).step == 30
+    assert policy_lib.load_checkpoint(reference_run, step=20).step == 20
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint for step 7; available: \[20, 25, 30\]"):
+        policy_lib.load_checkpoint(reference_run, step=7)
+
+
+def test_evaluator_loads_a_workdir(reference_run, policy):
+    from cast_jax.evaluate import resolve_policy
+
+    act = resolve_policy(str(reference_run))
+    image = _images()[0]
+    np.testing.assert_array_equal(act(image, "go forward"), policy.act(image, "go forward"))
+
+
+@pytest.mark.parametrize("instruction", INSTRUCTIONS)
+def test_prompts_use_the_training_layout(policy, instruction):
+    assert instruction in synthetic.INSTRUCTIONS
+    prompt = policy.task.encode_prompt(instruction)
+    assert prompt["input_mask"].sum() == len(policy.task.text_tokenizer.encode(instruction)) + 2
+
+
+@pytest.mark.parity
+def test_hf_export_greedy_decoding_matches_act(reference_run, policy, tmp_path):
+    torch = pytest.importorskip("torch")
+    transformers = pytest.importorskip("transformers")
+    from cast_jax.export_hf import export
+
+    out = export(str(reference_run), str(tmp_path / "hf"))
+    stats = json.loads((out / "dataset_statistics.json").read_text())
+    assert [d["name"] for d in stats["datasets"]] == list(policy.task.norm.names)
+    assert json.loads((out / "action_tokenizer.json").read_text())["num_bins"] == 32
+    model = transformers.PaliGemmaForConditionalGeneration.from_pretrained(out).eval()
+    task = policy.task
+    num_patches = task.model_config.vision.num_patches
+    first, bins = task.action_tokenizer.first_token_id, task.action_tokenizer.num_bins
+    suppress = [i for i in range(task.model_config.vocab_size) if not first <= i < first + bins]
+    for image in _images():
+        for instruction in INSTRUCTIONS:
+            prompt = task.encode_prompt(instruction)
+            ids = prompt["tokens"][prompt["input_mask"]]
+            input_ids = torch.tensor([[task.model_config.vocab.image_token_id] * num_patches + ids.tolist()])
+            pixels = policy.preprocess_image(image).astype(np.float32) / 127.5 - 1.0
+            with torch.no_grad():
+                generated = model.generate(
+                    input_ids=input_ids, attention_mask=torch.ones_like(input_ids),
+                    token_type_ids=torch.zeros_like(input_ids),
+                    pixel_values=torch.tensor(pixels).permute(2, 0, 1)[None],
+                    max_new_tokens=task.action_tokenizer.num_tokens, do_sample=False, suppress_tokens=suppress)
+            hf_tokens = generated[0, input_ids.shape[1]:].numpy()
+            np.testing.assert_array_equal(hf_tokens, policy.act_tokens(image, instruction))
