@@ -23,7 +23,9 @@ def decode_resize(encoded: Tensor, valid: Tensor, size: tuple[int, int]) -> Tens
         resized = lambda: tf.cast(tf.clip_by_value(tf.round(tf.image.resize(img, size)), 0, 255), tf.uint8)
         return tf.cond(same, lambda: img, resized)
 
-    return tf.cond(valid, decode, lambda: tf.zeros([*size, 3], tf.uint8))
+    out = tf.cond(valid, decode, lambda: tf.zeros([*size, 3], tf.uint8))
+    out.set_shape([*size, 3])
+    return out
 
 
 def augment(image: Tensor, seed: Tensor, config: FrameConfig) -> Tensor:
@@ -63,12 +65,11 @@ def frame_transform(frame: dict[str, Tensor], seed: Tensor, config: FrameConfig,
     mask = frame["image_mask"]
     if train:
         mask = history_dropout(mask, config.history_dropout, seeds[0])
-    window = frame["image"].shape[0]
-    crop_seeds = tf.random.experimental.stateless_split(seeds[1], window)
     images = []
-    for i in range(window):  # W is small and static; one augmentation draw per frame of the window
+    for i in range(frame["image"].shape[0]):  # W is small and static
         img = decode_resize(frame["image"][i], mask[i], config.image_size)
         if train and config.augment:
-            img = tf.cond(mask[i], lambda img=img, i=i: augment(img, crop_seeds[i], config), lambda img=img: img)
+            # One draw for the whole window: the crop and colours must not jitter from frame to frame.
+            img = tf.cond(mask[i], lambda img=img: augment(img, seeds[1], config), lambda img=img: img)
         images.append(img)
     return {**frame, "image": tf.stack(images), "image_mask": mask}

@@ -19,18 +19,20 @@ def mixture_weights(weights: Sequence[float], sizes: Sequence[int] | None = None
 
 
 def mix(datasets: Sequence[tf.data.Dataset], probabilities: np.ndarray, *, seed: int, train: bool) -> tf.data.Dataset:
-    """Training: an infinite stream, each element drawn from source i with probability p_i (sources repeat).
+    """Training: each element drawn from source i with probability p_i. The sources must already be
+    infinite (the pipeline repeats episodes before numbering them, so per-episode seeds keep advancing
+    from one epoch to the next).
 
     Evaluation: every source once, one after the other, in order (deterministic full pass).
     """
     if len(datasets) == 1:
-        return datasets[0].repeat() if train else datasets[0]
+        return datasets[0]
     if not train:
         out = datasets[0]
         for ds in datasets[1:]:
             out = out.concatenate(ds)
         return out
     return tf.data.Dataset.sample_from_datasets(
-        [ds.repeat() for ds in datasets], weights=[float(p) for p in probabilities], seed=seed,
+        list(datasets), weights=[float(p) for p in probabilities], seed=seed,
         stop_on_empty_dataset=False,
     )

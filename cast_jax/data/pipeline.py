@@ -170,6 +170,8 @@ class DataPipeline:
         shuffle = self.train and not full
         seed = _seed(cfg.seed, spec.display_name)
         ds = rlds.read_episodes(source.builder, split, shuffle=shuffle, seed=seed, num_threads=cfg.num_threads)
+        if shuffle:  # repeat here, before numbering episodes: every epoch draws new instructions and frames
+            ds = ds.repeat()
         keep = rlds.branch_filter(spec)
         if keep is not None:
             ds = ds.filter(keep)

@@ -162,9 +162,13 @@ def test_instruction_sampling_uses_every_non_empty_label(branch_data, tmp_path):
     src = cast_source(branch_data.data_dir, branches=("hindsight",))
     p = DataPipeline(pipeline_config([src], tmp_path, batch_size=64), metadata=True)
     seen = collections.defaultdict(collections.Counter)
-    for batch in itertools.islice(p, 12):
-        for e, s in zip(batch["episode_id"], batch["instruction"], strict=True):
+    per_frame = collections.defaultdict(set)
+    for batch in itertools.islice(p, 12):  # ~8 epochs
+        for e, t, s in zip(batch["episode_id"], batch["frame_index"], batch["instruction"], strict=True):
             seen[e.decode()][s.decode()] += 1
+            per_frame[e, int(t)].add(s)
+    # A frame seen in several epochs is not tied to one draw.
+    assert max(len(v) for v in per_frame.values()) == 2
     for eid, counts in seen.items():
         labels = [x for x in branch_data.sources[eid].instructions if x]
         assert set(counts) <= set(labels) and "" not in counts
