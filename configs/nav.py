@@ -56,16 +56,28 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         common.tiny_model(c, image_size=56)
         c.model.vision.width = 64
         c.model.text.update(width=64, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16)
-        c.data.source = "synthetic"
+        # python -m cast_jax.demo builds this oracle-labeled synthetic-world dataset on first use.
+        c.demo = ml_collections.ConfigDict({"num_trajectories": 60, "image_size": 64})
+        c.data.data_dir = f"{common.DEFAULT_CACHE_DIR}/demo/sim_cast/tfds"
+        c.data.datasets = "sim_cast"
+        c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 1.0})
+        c.data.metres_per_unit = 0.2
+        c.data.augment = False
+        c.data.shuffle_buffer = 5000
+        c.data.num_threads = 2
+        c.tokenizer.train_corpus = f"{common.DEFAULT_CACHE_DIR}/demo/sim_cast/instructions.txt"
+        c.tokenizer.train_vocab_size = 400
+        c.max_prefix_len = 20
         c.num_steps = 1500
         c.batch_size = 32
         c.eval.batch_size = 32
         c.eval.num_batches = 2
-        c.log_interval = 50
+        c.log_interval = 100
         c.eval_interval = 500
         c.save_interval = 500
         c.mesh.data, c.mesh.fsdp = 1, -1
         c.optimizer.lr = 1e-3
         c.optimizer.warmup_steps = 50
+        c.metrics.tensorboard = False
         return c
     raise ValueError(f"configs/nav.py: unknown variant {variant!r}; expected one of: standard, tiny, demo")

@@ -107,6 +107,7 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
     """
     if not config.workdir:
         raise ConfigError("config.workdir is empty: set --config.workdir=DIR (a local path or gs:// URL)")
+    optimizer_lib.learning_rate_schedule(config.optimizer, config.num_steps)  # validates the schedule's fields
     manager = checkpoints.make_manager(config.workdir, config.checkpoint)
     latest = manager.latest_step()
     metadata, meta = None, None
