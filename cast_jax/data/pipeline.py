@@ -148,6 +148,11 @@ class DataPipeline:
         s = self._sources[dataset_id]
         return statistics.affine_params(self.statistics[s.spec.group], self.config.normalization, s.unnormalized_dims)
 
+    def clip_fractions(self) -> dict[str, list[float]]:
+        """Per dataset, the [D] fraction of targets outside [-1, 1] after normalization (clipped by tokens)."""
+        mode = self.config.normalization.value
+        return {s.spec.display_name: self.statistics[s.spec.group].clip_fraction[mode].tolist() for s in self._sources}
+
     def skip_counts(self) -> dict[str, dict[str, int]]:
         """Episodes skipped so far by this stream, per dataset and failing field."""
         return self.skips.as_dict()

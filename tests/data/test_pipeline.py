@@ -115,6 +115,9 @@ def test_two_branches_mixed_half_half_share_statistics(branch_data, tmp_path):
     np.testing.assert_array_equal(c0, c1)
     np.testing.assert_array_equal(s0, s1)
     np.testing.assert_allclose(c0, (stats.p01 + stats.p99) / 2, rtol=1e-6)
+    # BOUNDS maps p01..p99 to [-1, 1]: about 1% clips at each end, reported per dataset.
+    for fractions in p.clip_fractions().values():
+        assert all(0 < f < 0.05 for f in fractions)
 
 
 def test_balance_by_size(branch_data, tmp_path):

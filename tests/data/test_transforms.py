@@ -227,3 +227,44 @@ def test_model_inputs_reject_bad_shapes(encoder):
         make_model_inputs(np.zeros((1, 8, 8, 3), np.float32), ["go"], None, encoder=encoder)
     with pytest.raises(ValueError, match="actions shape"):
         make_model_inputs(np.zeros((1, 8, 8, 3), np.uint8), ["go"], np.zeros((1, 4, 2)), encoder=encoder)
+
+
+# --- frames ----------------------------------------------------------------------------------------
+
+
+def _gradient(h: int = 40, w: int = 48) -> tf.Tensor:
+    yy, xx = np.mgrid[0:h, 0:w]
+    return tf.constant(np.stack([60 + 2 * xx, 60 + 3 * yy, 120 + xx - yy], -1).astype(np.uint8))
+
+
+def test_augmentation_is_seeded_and_ops_draw_independently():
+    from cast_jax.data import frames
+    from cast_jax.data.config import FrameConfig
+
+    crop_only = FrameConfig(image_size=(40, 48), augment=True, brightness=0, contrast=0, saturation=0, hue=0)
+    with_brightness = FrameConfig(image_size=(40, 48), augment=True, brightness=0.1, contrast=0, saturation=0, hue=0)
+    seed = tf.constant([3, 4], tf.int64)
+    a = frames.augment(_gradient(), seed, crop_only).numpy().astype(int)
+    np.testing.assert_array_equal(a, frames.augment(_gradient(), seed, crop_only))  # seeded
+    assert not np.array_equal(a, frames.augment(_gradient(), tf.constant([3, 5], tf.int64), crop_only))
+    # Turning brightness on keeps the same crop: the difference is one constant shift.
+    diff = frames.augment(_gradient(), seed, with_brightness).numpy().astype(int) - a
+    assert diff.std() < 1.0 and abs(diff.mean()) > 0.5
+
+
+def test_history_dropout_never_drops_the_current_frame():
+    from cast_jax.data import frames
+
+    masks = np.stack([frames.history_dropout(tf.ones([4], tf.bool), 0.5, tf.constant([i, 0], tf.int64)).numpy()
+                      for i in range(400)])
+    assert masks[:, -1].all()
+    assert abs(masks[:, :-1].mean() - 0.5) < 0.06
+
+
+def test_decode_resize():
+    from cast_jax.data import frames, schema
+
+    data = tf.constant(schema.encode_image(np.full((10, 20, 3), 77, np.uint8), "png"))
+    out = frames.decode_resize(data, tf.constant(True), (6, 8)).numpy()
+    assert out.shape == (6, 8, 3) and (out == 77).all()
+    assert (frames.decode_resize(tf.constant(b""), tf.constant(False), (6, 8)).numpy() == 0).all()
