@@ -130,7 +130,8 @@ class PipelineConfig:
       normalization: how actions are normalized; `unnormalized_dims` are left raw (e.g. a gripper),
         added to the standardizer's own list.
       clip_actions: clip normalized actions to [-1, 1] in the batch's `actions` (tokens always clip).
-      balance_by_size: multiply each source's weight by its number of training frames.
+      balance_by_size: multiply each source's weight by its number of training frames (counted by the
+        statistics pass, before `max_frames_per_episode` subsampling).
       shuffle_buffer: frames held (still encoded) by the shuffle; with `episode_buffer` and the
         prefetch depth, this bounds RAM.
       episode_buffer: episodes interleaved when flattening to frames (decorrelates neighbours).

@@ -173,7 +173,7 @@ class DataPipeline:
         spec = source.spec
         split = spec.split if full else rlds.host_split(spec.split, self.process_index, self.process_count)
         shuffle = self.train and not full
-        seed = _seed(cfg.seed, spec.display_name)
+        seed = _seed(cfg.seed, spec.display_name, self.process_index)  # hosts draw independently
         ds = rlds.read_episodes(source.builder, split, shuffle=shuffle, seed=seed, num_threads=cfg.num_threads)
         if shuffle:  # repeat here, before numbering episodes: every epoch draws new instructions and frames
             ds = ds.repeat()
@@ -290,11 +290,12 @@ class DataPipeline:
         sizes = [self.statistics[s.spec.group].frames_per_source[s.spec.display_name] for s in self._sources]
         probs = mixture.mixture_weights([s.spec.weight for s in self._sources], sizes if cfg.balance_by_size else None)
         self.mixture_probabilities = probs
-        ds = mixture.mix([self._frames(s) for s in self._sources], probs, seed=_seed(cfg.seed, "mix"),
+        host = self.process_index  # every host draws its own mixing, shuffling and augmentation
+        ds = mixture.mix([self._frames(s) for s in self._sources], probs, seed=_seed(cfg.seed, "mix", host),
                          train=self.train)
         if self.train:
-            ds = ds.shuffle(cfg.shuffle_buffer, seed=_seed(cfg.seed, "shuffle"), reshuffle_each_iteration=True)
-        aug_seed = tf.constant(_seed(cfg.seed, "augment"), tf.int64)
+            ds = ds.shuffle(cfg.shuffle_buffer, seed=_seed(cfg.seed, "shuffle", host), reshuffle_each_iteration=True)
+        aug_seed = tf.constant(_seed(cfg.seed, "augment", host), tf.int64)
         ds = ds.enumerate().map(
             lambda i, f: frames.frame_transform(f, tf.stack([aug_seed, i]), cfg.frames, self.train),
             num_parallel_calls=cfg.num_threads, deterministic=True,
