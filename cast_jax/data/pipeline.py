@@ -113,6 +113,13 @@ class DataPipeline:
         self._encoder = batches.PromptEncoder(tokenizer) if tokenizer is not None else None
         self._sources = [_Source(i, s, config) for i, s in enumerate(config.sources)]
         self._check_groups()
+        if tokenizer is not None:
+            want = (tokenizer.action.horizon, tokenizer.action.action_dim)
+            for s in self._sources:
+                got = (config.trajectory.horizon, s.standardizer.action_dim)
+                if got != want:
+                    raise ValueError(f"dataset {s.spec.display_name!r}: chunks of (horizon, dim) {got}, but the "
+                                     f"action tokenizer expects {want}")
         self.skips = rlds.SkipCounter(self.dataset_names)
         self.statistics = self._load_statistics(statistics or {})
         self._dataset = self._build()

@@ -153,3 +153,13 @@ def test_schema_rejects_inconsistent_episodes():
                                       atomic_command="turn left", counterfactual_index=0)
     with pytest.raises(ValueError, match="atomic_command: 'spin' is not one of"):
         schema.atomic_episode(ep, start=0, end=5, command="spin")
+
+
+def test_tokenizer_must_match_the_chunks(branch_data, tmp_path, spm_model_path):
+    from cast_jax.data.batches import TokenizerSpec
+    from cast_jax.tokenizers import BinActionTokenizer
+
+    spec = TokenizerSpec(spm_model_path, BinActionTokenizer(16, 4, 2, 600))
+    src = DataSource(name="cast_sim", data_dir=str(branch_data.data_dir))
+    with pytest.raises(ValueError, match=r"dataset 'cast_sim': chunks of \(horizon, dim\) \(8, 2\).*expects \(4, 2\)"):
+        DataPipeline(pipeline_config([src], tmp_path), tokenizer=spec)
