@@ -1,0 +1,103 @@
+"""The trained atomic policy as counterfactual generation uses it.
+
+    policy = AtomicPolicy.load(workdir)                     # the EMA weights of the latest checkpoint
+    chunks = policy.sample(images, ["turn left", "stop"], seed=0)   # [B, H, 2] per-step deltas
+    poses = chunk_to_poses(chunks[0], pose_at_branch, waypoint_spacing)  # [H+1, 3] world frame
+
+`sample` takes uint8 frames [B, context, h, w, 3] (oldest first, the current frame last, at the size the
+policy was trained on) and returns per-step deltas in the robot frame at the current frame, in
+waypoint-spacing units: the VLA's action convention (cast_jax.data.trajectory.navigation_targets). The
+images go through `cast_jax.models.atomic.preprocess_images`, the function training used.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cast_jax.models import atomic as model_lib
+from cast_jax.models import diffusion
+
+
+def chunk_to_poses(chunk: np.ndarray, pose: np.ndarray, waypoint_spacing: float) -> np.ndarray:
+    """A chunk at `pose` -> the H+1 world-frame poses of the counterfactual ending (the first is `pose`).
+
+    Args:
+      chunk: [H, 2] per-step deltas in the robot frame at `pose`, in waypoint-spacing units.
+      pose: [3] world-frame (x, y, yaw) at the branch frame.
+      waypoint_spacing: metres per step of the dataset.
+    Returns: [H+1, 3] (x, y, yaw); yaw is the direction of travel, kept while the chunk stands still.
+    """
+    chunk, pose = np.asarray(chunk, np.float64), np.asarray(pose, np.float64)
+    if chunk.ndim != 2 or chunk.shape[1] != 2 or pose.shape != (3,):
+        raise ValueError(f"expected chunk [H, 2] and pose [3], got {chunk.shape} and {pose.shape}")
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    world = chunk * waypoint_spacing @ np.array([[c, s], [-s, c]])  # robot-frame deltas rotated by yaw
+    xy = pose[:2] + np.concatenate([np.zeros((1, 2)), np.cumsum(world, 0)])
+    yaw = np.empty(len(xy))
+    yaw[0] = pose[2]
+    for i, d in enumerate(world, start=1):
+        yaw[i] = np.arctan2(d[1], d[0]) if np.hypot(*d) > 1e-3 * waypoint_spacing else yaw[i - 1]
+    return np.concatenate([xy, yaw[:, None]], axis=1)
+
+
+class AtomicPolicy:
+    """Trained parameters + the configuration they were trained with; `sample` is jitted per batch shape."""
+
+    def __init__(self, config: model_lib.AtomicModelConfig, params: Any, action_bounds: dict[str, Sequence[float]],
+                 *, method: str = "ddpm", ddim_steps: int = 5):
+        self.config = config
+        self.params = params
+        self.center = np.asarray(action_bounds["center"], np.float32)
+        self.scale = np.asarray(action_bounds["scale"], np.float32)
+        schedule = diffusion.squared_cosine_schedule(config.diffusion_steps)
+        if method == "ddpm":
+            self.timesteps, self.eta = diffusion.ddpm_timesteps(schedule)
+        elif method == "ddim":
+            self.timesteps, self.eta = diffusion.ddim_timesteps(schedule, ddim_steps)
+        else:
+            raise ValueError(f"method must be 'ddpm' or 'ddim', got {method!r}")
+        self._sample = jax.jit(self._normalized_chunks)
+
+    @classmethod
+    def load(cls, workdir: str, step: int | None = None, **kwargs) -> AtomicPolicy:
+        """The EMA parameters (the raw ones if the run kept no EMA) of checkpoint `step` (default: latest)."""
+        import orbax.checkpoint as ocp
+
+        from cast_jax.train import checkpoints
+
+        manager = ocp.CheckpointManager(checkpoints.checkpoint_dir(workdir))
+        step = manager.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"{workdir}: no checkpoint (train with --config=atomic first)")
+        meta = checkpoints.restore_meta(manager, step)
+        task = meta["task"]
+        if "action_bounds" not in task:
+            raise ValueError(f"{workdir}: checkpoint {step} is not an atomic-policy run")
+        state = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+        params = state["ema"] if state.get("ema") is not None else state["params"]
+        manager.close()
+        return cls(model_lib.AtomicModelConfig.from_dict(task["model"]), jax.device_put(params),
+                   task["action_bounds"], **kwargs)
+
+    def _normalized_chunks(self, params: Any, images: jax.Array, command: jax.Array, keys: jax.Array) -> jax.Array:
+        return model_lib.sample_chunks(self.config, params, images, command, keys, self.timesteps, self.eta)
+
+    def sample(self, images: np.ndarray, commands: Sequence[str], seed: int) -> np.ndarray:
+        """uint8 [B, context, h, w, 3] + B commands -> float32 [B, H, 2] per-step deltas (waypoint units).
+
+        Sample i depends only on (seed, i, images[i], commands[i]): the same seed gives the same chunks,
+        and neither the batch size nor the other samples change one.
+        """
+        images = np.asarray(images)
+        model_lib.check_images(images, self.config)
+        command = model_lib.encode_commands(commands, self.config)
+        if len(command) != images.shape[0]:
+            raise ValueError(f"{len(command)} commands for {images.shape[0]} observations")
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.arange(images.shape[0]))
+        normalized = np.asarray(self._sample(self.params, images, command, keys))
+        return normalized * self.scale + self.center
