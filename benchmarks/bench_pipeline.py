@@ -48,13 +48,21 @@ def run_one(args: argparse.Namespace, threads: int) -> dict:
     pipeline = DataPipeline(config, tokenizer=spec)  # statistics come from the cache after the first run
     for _ in range(args.warmup):
         next(pipeline)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), _cpu_seconds()
     frames = 0
     for _ in range(args.batches):
         frames += len(next(pipeline)["image"])
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu_start
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # ru_maxrss is KiB on Linux
-    return {"threads": threads, "frames_per_s": frames / seconds, "peak_rss_gb": peak_gb, "frames": frames}
+    # CPU time per frame (all threads) does not depend on what else runs on the machine; on a quiet
+    # machine with C cores the pipeline cannot beat C / cpu_per_frame frames/s.
+    return {"threads": threads, "frames_per_s": frames / seconds, "cpu_ms_per_frame": 1000 * cpu / frames,
+            "peak_rss_gb": peak_gb, "frames": frames}
+
+
+def _cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def main() -> None:
@@ -81,8 +89,9 @@ def main() -> None:
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         rows.append(json.loads(out.strip().splitlines()[-1]))
         r = rows[-1]
-        print(f"threads {r['threads']:2d}: {r['frames_per_s']:8.1f} frames/s, peak RSS {r['peak_rss_gb']:.2f} GB",
-              flush=True)
+        print(f"threads {r['threads']:2d}: {r['frames_per_s']:8.1f} frames/s, "
+              f"{r['cpu_ms_per_frame']:.2f} CPU-ms/frame, "
+              f"peak RSS {r['peak_rss_gb']:.2f} GB", flush=True)
     print(json.dumps(rows))
 
 

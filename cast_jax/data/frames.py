@@ -20,7 +20,8 @@ def decode_resize(encoded: Tensor, valid: Tensor, size: tuple[int, int]) -> Tens
         img = tf.io.decode_image(encoded, channels=3, expand_animations=False)
         img.set_shape([None, None, 3])
         same = tf.reduce_all(tf.equal(tf.shape(img)[:2], size))
-        resized = lambda: tf.cast(tf.clip_by_value(tf.round(tf.image.resize(img, size)), 0, 255), tf.uint8)
+        # Bilinear output stays within [0, 255]; +0.5 then a saturating cast rounds in one pass.
+        resized = lambda: tf.saturate_cast(tf.image.resize(img, size) + 0.5, tf.uint8)
         return tf.cond(same, lambda: img, resized)
 
     out = tf.cond(valid, decode, lambda: tf.zeros([*size, 3], tf.uint8))
