@@ -268,3 +268,28 @@ def test_decode_resize():
     out = frames.decode_resize(data, tf.constant(True), (6, 8)).numpy()
     assert out.shape == (6, 8, 3) and (out == 77).all()
     assert (frames.decode_resize(tf.constant(b""), tf.constant(False), (6, 8)).numpy() == 0).all()
+
+
+# --- mixing ----------------------------------------------------------------------------------------
+
+
+@settings(max_examples=5, deadline=None)
+@given(weights=st.lists(st.floats(0.05, 5.0), min_size=2, max_size=4), seed=st.integers(0, 1000))
+def test_mixture_matches_its_weights(weights, seed):
+    from cast_jax.data import mixture
+
+    probs = mixture.mixture_weights(weights)
+    sources = [tf.data.Dataset.from_tensors(np.int64(i)).repeat() for i in range(len(weights))]
+    n = 3000
+    draws = np.fromiter(mixture.mix(sources, probs, seed=seed, train=True).take(n).as_numpy_iterator(), np.int64)
+    for i, p in enumerate(probs):
+        assert abs((draws == i).mean() - p) < 5 * np.sqrt(p * (1 - p) / n) + 1e-3
+
+
+def test_mixture_weights_balance_and_reject_nonsense():
+    from cast_jax.data import mixture
+
+    np.testing.assert_allclose(mixture.mixture_weights([0.4, 0.4, 0.2]), [0.4, 0.4, 0.2])
+    np.testing.assert_allclose(mixture.mixture_weights([1, 1], sizes=[100, 300]), [0.25, 0.75])
+    with pytest.raises(ValueError, match="positive sum"):
+        mixture.mixture_weights([0, 0])
