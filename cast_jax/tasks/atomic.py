@@ -101,22 +101,26 @@ def load_split(
     builder = rlds.open_builder(source)
     ds = rlds.read_episodes(builder, rlds.host_split(split, process_index, process_count), shuffle=False, seed=0,
                             num_threads=2)
-    ds = ds.filter(rlds.branch_filter(source)).map(lambda ep: rlds.standardize_cast(rlds.stack_steps(ep), source))
+    def prepare(episode: dict[str, Any]) -> dict[str, Any]:
+        traj = rlds.standardize_cast(rlds.stack_steps(episode), source)
+        targets, _ = trajectory.navigation_targets(traj["position"], traj["yaw"], traj["waypoint_spacing"], horizon)
+        decode = lambda encoded: frames.decode_resize(encoded, tf.constant(True), input_size)
+        return {"position": traj["position"], "yaw": traj["yaw"], "spacing": traj["waypoint_spacing"],
+                "targets": targets, "frames": tf.map_fn(decode, traj["image"], fn_output_signature=tf.uint8)}
+
+    ds = ds.filter(rlds.branch_filter(source)).map(prepare, num_parallel_calls=2, deterministic=True)
     images, windows, commands, actions = [], [], [], []
     offset = 0
-    for traj in ds:
-        targets, _ = trajectory.navigation_targets(traj["position"], traj["yaw"], traj["waypoint_spacing"], horizon)
-        targets = targets.numpy()
-        t, c = atomic_samples(traj["position"].numpy(), traj["yaw"].numpy(), targets,
-                              waypoint_spacing=float(traj["waypoint_spacing"]), context=context)
+    for traj in ds.as_numpy_iterator():
+        t, c = atomic_samples(traj["position"], traj["yaw"], traj["targets"], waypoint_spacing=float(traj["spacing"]),
+                              context=context)
         if not len(t):
             continue
-        decoded = [frames.decode_resize(e, tf.constant(True), input_size).numpy() for e in traj["image"]]
-        images.append(np.stack(decoded))
+        images.append(traj["frames"])
         windows.append(offset + t[:, None] - (context - 1) + np.arange(context)[None])
         commands.append(c)
-        actions.append(targets[t])
-        offset += len(decoded)
+        actions.append(traj["targets"][t])
+        offset += len(traj["frames"])
     if not commands:
         raise ValueError(f"dataset {name!r} split {split!r} (host {process_index}/{process_count}): no atomic samples")
     return AtomicData(np.concatenate(images), np.concatenate(windows), np.concatenate(commands),

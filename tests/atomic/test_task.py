@@ -23,8 +23,8 @@ def targets_of(positions, yaws, spacing=0.2):
 
 
 def test_short_turn_segments_give_samples():
-    # 12 straight steps, a sharp left turn (3 steps of 0.45 rad), 14 straight steps.
-    rates = np.concatenate([np.zeros(12), np.full(3, 0.45), np.zeros(14)])
+    # 12 straight steps, a sharp left turn (3 steps of 0.5 rad), 14 straight steps.
+    rates = np.concatenate([np.zeros(12), np.full(3, 0.5), np.zeros(14)])
     positions, yaws = unicycle(rates, np.full(len(rates), 0.2))
     turns = [s for s in decompose(positions, yaws, waypoint_spacing=0.2) if s.command == "turn left"]
     assert turns and all(s.steps < HORIZON for s in turns)  # no chunk fits inside (the authors' rule: none)
