@@ -49,17 +49,14 @@ def pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size
 class PipelineStream:
     """A DataPipeline whose position survives restarts (see the module docstring)."""
 
-    def __init__(self, pipeline: DataPipeline, state_dir: str | None, keep: int, drop_partial: bool = False):
+    def __init__(self, pipeline: DataPipeline, state_dir: str | None, keep: int):
         self.pipeline = pipeline
         self.state_dir = epath.Path(state_dir) / f"process_{pipeline.process_index}" if state_dir else None
         self.keep = keep
-        self.drop_partial = drop_partial
         self._count = 0
 
     def __iter__(self) -> Iterator[Batch]:
         for batch in self.pipeline:
-            if self.drop_partial and len(batch["image"]) != self.pipeline.config.batch_size:
-                return  # the held-out split's last, short batch would not divide over the devices
             self._count += 1
             yield {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype != object}
 

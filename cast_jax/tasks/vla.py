@@ -196,14 +196,17 @@ class VLATask:
         pipeline_config = pipeline_stream.pipeline_config(
             c, split=split, batch_size=batch_size // process_count, image_size=self.model_config.vision.image_size,
             horizon=self.action_tokenizer.horizon)
+        # Held-out batches are drawn like training ones (the mixture, every branch) but from a fixed seed and
+        # without augmentation, so every evaluation sees the same batches; an ordered pass would show one
+        # source only within the first few batches.
         pipeline = DataPipeline(pipeline_config, tokenizer=spec, process_index=process_index,
-                                process_count=process_count, train=train,
+                                process_count=process_count, train=True,
                                 statistics=(self.statistics or {}).get("groups"))
         if train:
             self.statistics = pipeline.statistics_json()
             self.norm = DatasetNorm.from_list(pipeline_stream.normalization_entries(pipeline, c.data.metres_per_unit))
         state_dir = str(epath.Path(c.workdir) / "data_state") if train else None
-        return pipeline_stream.PipelineStream(pipeline, state_dir, keep=c.checkpoint.keep, drop_partial=not train)
+        return pipeline_stream.PipelineStream(pipeline, state_dir, keep=c.checkpoint.keep)
 
     def train_stream(self, process_index: int, process_count: int) -> DataStream:
         self.check_ready()

@@ -15,6 +15,7 @@ from typing import Any
 import jax
 import ml_collections
 from etils import epath
+from tqdm import tqdm
 
 # Dense bf16 peak FLOP/s per device, for the MFU estimate (override with config.metrics.peak_flops).
 PEAK_FLOPS = {
@@ -106,7 +107,7 @@ class MetricWriter:
             return
         values = {f"{prefix}{k}": float(v) for k, v in metrics.items()}
         shown = " ".join(f"{k}={_fmt(v)}" for k, v in values.items())
-        print(f"[step {step}] {shown}", flush=True)
+        tqdm.write(f"[step {step}] {shown}")  # above the progress bar, not through it
         self._jsonl.write(json.dumps({"step": step, **values}) + "\n")
         self._jsonl.flush()
         if self._tb is not None:

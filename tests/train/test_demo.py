@@ -1,0 +1,26 @@
+"""The README's first command, shrunk: data on first use, training, closed-loop evaluation, the table."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from .conftest import REPO, subprocess_env
+
+pytestmark = pytest.mark.slow
+
+
+def test_demo_runs_end_to_end(session_dirs, tmp_path):
+    args = [sys.executable, "-m", "cast_jax.demo", f"--workdir={tmp_path / 'run'}", "--trials=1",
+            f"--config.cache_dir={tmp_path / 'cache'}", "--config.demo.num_trajectories=4", "--config.num_steps=10",
+            "--config.optimizer.warmup_steps=2", "--config.eval_interval=0", "--config.save_interval=10",
+            "--config.data.shuffle_buffer=64"]
+    out = subprocess.run(args, cwd=REPO, env=subprocess_env(session_dirs), capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "demo dataset:" in out.stdout and "[demo] done" in out.stdout
+    table = out.stdout[out.stdout.index("task "):]
+    assert "overall" in table and "/27" in table  # 27 tasks x 1 trial
+    assert (tmp_path / "run" / "eval" / "run0" / "results.json").is_file()
