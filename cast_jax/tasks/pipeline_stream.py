@@ -2,8 +2,9 @@
 
 Stream position: the tf.data iterator (shuffle buffers included) is written with tf.train.Checkpoint to
 ``<workdir>/data_state/process_<i>/batch_<n>`` when the trainer asks for the state, and the JSON state
-names that file. The newest `keep` files are kept (the checkpoint manager's keep-last count); a checkpoint
-kept for longer (keep_every) whose stream file was pruned resumes with a fresh stream and says so.
+names that file (relative to the folder, so a workdir can be moved or copied). The newest `keep` files
+are kept (the checkpoint manager's keep-last count); a checkpoint kept for longer (keep_every) whose
+stream file was pruned resumes with a fresh stream and says so.
 """
 
 from __future__ import annotations
@@ -18,16 +19,23 @@ from etils import epath
 from cast_jax.data.batches import TokenizerSpec
 from cast_jax.data.config import DataSource, FrameConfig, Normalization, PipelineConfig, TrajectoryConfig
 from cast_jax.data.pipeline import DataPipeline
+from cast_jax.data.schema import BRANCH_NAMES
 from cast_jax.tasks.base import Batch
+from cast_jax.train.config_loading import ConfigError
 
 
 def pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size: int, image_size: int,
                     horizon: int) -> PipelineConfig:
-    """One source per (dataset, branch with weight > 0); all branches of a dataset share its statistics."""
+    """One source per (dataset, branch with weight > 0), in the order of the branch schema (hindsight,
+    counterfactual, atomic), so `dataset_id`s are stable; all branches of a dataset share its statistics."""
     d = config.data
+    unknown = set(d.branch_weights) - set(BRANCH_NAMES)
+    if unknown:
+        raise ConfigError(f"config.data.branch_weights: unknown branches {sorted(unknown)}; expected {BRANCH_NAMES}")
     sources = []
     for name in [n.strip() for n in d.datasets.split(",") if n.strip()]:
-        for branch, weight in d.branch_weights.items():
+        for branch in BRANCH_NAMES:
+            weight = d.branch_weights.get(branch, 0.0)
             if weight > 0:
                 sources.append(DataSource(name=name, data_dir=d.data_dir, split=split, branches=(branch,),
                                           weight=weight, stats_group=name, label=f"{name}/{branch}",
@@ -64,12 +72,15 @@ class PipelineStream:
         if self.state_dir is None:
             raise ValueError("this stream was built without a state folder; it cannot be resumed")
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        path = self.pipeline.save_state(str(self.state_dir / f"batch_{self._count}"))
+        name = f"batch_{self._count}"
+        self.pipeline.save_state(str(self.state_dir / name))
         self._prune()
-        return {"batches": self._count, "tf_checkpoint": path}
+        return {"batches": self._count, "tf_checkpoint": name}  # relative: the workdir may move
 
     def set_state(self, state: dict[str, Any]) -> None:
-        path = state["tf_checkpoint"]
+        if self.state_dir is None:
+            raise ValueError("this stream was built without a state folder; it cannot be resumed")
+        path = str(self.state_dir / state["tf_checkpoint"])
         if not epath.Path(path + ".index").exists():
             print(f"data stream state {path} was pruned; this host's stream starts afresh", flush=True)
             return

@@ -29,7 +29,7 @@ from cast_jax.train.config_loading import ConfigError
 # Fields a resumed run may change: where and how often it logs and saves, how long it runs, its mesh.
 # Every other field must equal the stored one (it would change the model, the data or the optimizer).
 RESUMABLE_CHANGES = ("workdir", "num_steps", "log_interval", "eval_interval", "save_interval", "mesh", "checkpoint",
-                     "metrics", "eval", "cache_dir", "init_from", "dry_run")
+                     "metrics", "eval", "cache_dir", "init_from")
 
 
 def checkpoint_dir(workdir: str) -> epath.Path:

@@ -31,10 +31,11 @@ def session_dirs(tmp_path_factory) -> dict[str, Path]:
 
 
 def tiny_overrides(workdir: Path, cache: Path, **extra) -> list[tuple[str, str]]:
-    """Overrides for a deterministic nav:tiny run: every step logged, a checkpoint every 5 steps, evaluation
-    every 15."""
+    """Overrides for a deterministic nav:tiny run: every step logged, a checkpoint every 5 steps (the last 3
+    kept, and every 10th), evaluation every 15, TensorBoard on."""
     fields = {"workdir": str(workdir), "cache_dir": str(cache), "num_steps": REFERENCE_STEPS,
-              "log_interval": 1, "save_interval": 5, "eval_interval": 15, **extra}
+              "log_interval": 1, "save_interval": 5, "eval_interval": 15, "checkpoint.keep_every": 10,
+              "metrics.tensorboard": True, **extra}
     return [(k, str(v)) for k, v in fields.items()]
 
 

@@ -43,8 +43,9 @@ def test_freeze_regex():
         optimizer.frozen_mask(params, "([")
 
 
-def _toy(accum_steps: int = 1, freeze: str = "", weight_decay: float = 0.0, steps: int = 3):
-    """A linear regression trained with the real step; returns the final params."""
+def _toy(accum_steps: int = 1, freeze: str = "", weight_decay: float = 0.0, steps: int = 3, ema_decay: float = 0.0,
+         history: list | None = None):
+    """A linear regression trained with the real step; returns the final state and metrics."""
     params = {"frozen": {"w": jnp.full((3, 2), 0.5)}, "net": {"w": jnp.zeros((3, 2)), "b": jnp.ones((2,))}}
 
     def loss_fn(p, batch, rng):
@@ -56,24 +57,28 @@ def _toy(accum_steps: int = 1, freeze: str = "", weight_decay: float = 0.0, step
     tx = optimizer.make_optimizer(opt, 10, params)
     mesh = mesh_lib.make_mesh(ml_collections.ConfigDict({"data": 1, "fsdp": -1}), jax.devices()[:1])
     step = jax.jit(make_train_step(loss_fn, tx, optimizer.learning_rate_schedule(opt, 10),
-                                   optimizer.frozen_mask(params, freeze), jax.random.PRNGKey(0), mesh, accum_steps))
-    state = state_lib.create(lambda _: params, tx, jax.random.PRNGKey(0), use_ema=False)
+                                   optimizer.frozen_mask(params, freeze), jax.random.PRNGKey(0), mesh, accum_steps,
+                                   ema_decay))
+    state = state_lib.create(lambda _: params, tx, jax.random.PRNGKey(0), use_ema=ema_decay > 0)
     rng = np.random.default_rng(0)
     for _ in range(steps):
         x = rng.normal(size=(8, 3)).astype(np.float32)
         state, metrics = step(state, {"x": x, "y": x[:, :2] * 2.0})
-    return state.params, metrics
+        if history is not None:
+            history.append(state.params)
+    return state, metrics
 
 
 def test_gradient_accumulation_matches_the_full_batch():
-    full, m1 = _toy(accum_steps=1)
-    accumulated, m4 = _toy(accum_steps=4)
+    (full, m1), (accumulated, m4) = _toy(accum_steps=1), _toy(accum_steps=4)
+    full, accumulated = full.params, accumulated.params
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), full, accumulated)
     assert float(m4["grad_norm"]) == pytest.approx(float(m1["grad_norm"]), rel=1e-5)
 
 
 def test_frozen_parameters_do_not_move():
-    params, metrics = _toy(freeze="^frozen/")
+    state, metrics = _toy(freeze="^frozen/")
+    params = state.params
     np.testing.assert_array_equal(params["frozen"]["w"], np.full((3, 2), 0.5))
     assert not np.allclose(params["net"]["w"], 0.0)
     assert float(metrics["lr"]) > 0
@@ -86,3 +91,13 @@ def test_weight_decay_skips_vectors():
     updates, _ = tx.update(zero, tx.init(params), params)
     np.testing.assert_allclose(updates["w"], -0.1 * 0.5 * np.ones((3, 2)), rtol=1e-6)  # lr at step 0 of 10
     np.testing.assert_array_equal(updates["b"], np.zeros(2))
+
+
+def test_ema_tracks_the_parameters():
+    history = []
+    state, _ = _toy(ema_decay=0.5, history=history)
+    initial = {"frozen": {"w": np.full((3, 2), 0.5)}, "net": {"w": np.zeros((3, 2)), "b": np.ones((2,))}}
+    expected = initial
+    for params in history:
+        expected = jax.tree.map(lambda e, p: 0.5 * e + 0.5 * np.asarray(p), expected, params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6), state.ema, expected)

@@ -37,7 +37,7 @@ def test_act_returns_the_unnormalized_chunk(policy):
 def test_load_picks_a_step_and_rejects_missing_ones(reference_run):
     assert policy_lib.load_checkpoint(reference_run).step == 30
     assert policy_lib.load_checkpoint(reference_run, step=20).step == 20
-    with pytest.raises(FileNotFoundError, match=r"no checkpoint for step 7; available: \[20, 25, 30\]"):
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint for step 7; available: \[10, 20, 25, 30\]"):
         policy_lib.load_checkpoint(reference_run, step=7)
 
 

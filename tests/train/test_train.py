@@ -33,11 +33,12 @@ def test_metrics_file(reference_run):
         assert np.isfinite(val[-1][key]), key
     assert any(k.startswith("val/steer/branch/") for k in val[-1])
     assert any(k.startswith("val/steer/dataset/") for k in val[-1])
+    assert list((reference_run / "tensorboard").glob("events.out.tfevents.*"))
 
 
 def test_checkpoint_carries_config_statistics_tokenizer_and_stream(reference_run, session_dirs):
     manager = checkpoints.make_manager(str(reference_run), tiny_config(reference_run, session_dirs["cache"]).checkpoint)
-    assert manager.all_steps() == [20, 25, 30]  # keep = 3
+    assert manager.all_steps() == [10, 20, 25, 30]  # the last 3, plus every 10th
     meta = checkpoints.restore_meta(manager, 30)
     manager.close()
     assert meta["step"] == 30 and meta["config"]["num_steps"] == REFERENCE_STEPS
