@@ -101,3 +101,13 @@ class AtomicPolicy:
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.arange(images.shape[0]))
         normalized = np.asarray(self._sample(self.params, images, command, keys))
         return normalized * self.scale + self.center
+
+    def act(self, image: np.ndarray, instruction: str, seed: int = 0) -> np.ndarray:
+        """One observation -> one chunk [H, 2]: image uint8 [context, h, w, 3] ([h, w, 3] when context is 1)."""
+        image = np.asarray(image)
+        if image.ndim == 3 and self.config.context == 1:
+            image = image[None]
+        if image.ndim != 4:
+            raise ValueError(f"act takes the {self.config.context} context frames [context, h, w, 3] of one "
+                             f"observation, got shape {image.shape}")
+        return self.sample(image[None], [instruction], seed)[0]

@@ -39,6 +39,14 @@ def test_same_seed_same_chunks_and_batch_size_does_not_change_a_chunk(policy, ti
     np.testing.assert_allclose(policy.sample(other, ["turn left", "stop", "stop", "stop"], seed=3)[0], a[0], atol=1e-5)
 
 
+def test_act_is_sample_of_one(policy, tiny_config):
+    images = frames(tiny_config, 1)
+    np.testing.assert_array_equal(policy.act(images[0], "turn right", seed=5),
+                                  policy.sample(images, ["turn right"], seed=5)[0])
+    with pytest.raises(ValueError, match="context frames"):
+        policy.act(images[0, 0], "turn right")
+
+
 def test_bad_input_raises(policy, tiny_config):
     images = frames(tiny_config, 2)
     with pytest.raises(ValueError, match="unknown atomic command 'turn around'"):
