@@ -70,6 +70,38 @@ class Throughput:
         return out
 
 
+class EventFileWriter:
+    """TensorBoard scalars without the tensorboard package: an event file is a TFRecord file of Event
+    protos (TensorFlow's own writer, tf.summary, needs tensorboard installed)."""
+
+    def __init__(self, logdir: str):
+        import socket
+
+        import tensorflow as tf
+        from tensorflow.core.util import event_pb2
+
+        tf.config.set_visible_devices([], "GPU")
+        self._event_pb2 = event_pb2
+        epath.Path(logdir).mkdir(parents=True, exist_ok=True)
+        path = f"{logdir}/events.out.tfevents.{int(time.time())}.{socket.gethostname()}"
+        self._writer = tf.io.TFRecordWriter(path)
+        self._write(event_pb2.Event(wall_time=time.time(), file_version="brain.Event:2"))
+
+    def _write(self, event) -> None:
+        self._writer.write(event.SerializeToString())
+
+    def scalars(self, step: int, values: Mapping[str, float]) -> None:
+        from tensorflow.core.framework import summary_pb2
+
+        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=k, simple_value=v)
+                                             for k, v in values.items()])
+        self._write(self._event_pb2.Event(wall_time=time.time(), step=step, summary=summary))
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()
+
+
 class MetricWriter:
     """stdout + metrics.jsonl + TensorBoard (+ wandb); a no-op on every process but 0."""
 
@@ -84,11 +116,7 @@ class MetricWriter:
         if resumed_from is not None:
             self._truncate_note(resumed_from)
         if config.metrics.tensorboard:
-            import tensorflow as tf
-
-            tf.config.set_visible_devices([], "GPU")
-            self._tf = tf
-            self._tb = tf.summary.create_file_writer(str(root / "tensorboard"))
+            self._tb = EventFileWriter(str(root / "tensorboard"))
         if config.metrics.wandb:
             try:
                 import wandb
@@ -111,10 +139,7 @@ class MetricWriter:
         self._jsonl.write(json.dumps({"step": step, **values}) + "\n")
         self._jsonl.flush()
         if self._tb is not None:
-            with self._tb.as_default(step=step):
-                for k, v in values.items():
-                    self._tf.summary.scalar(k, v)
-            self._tb.flush()
+            self._tb.scalars(step, values)
         if self._wandb is not None:
             self._wandb.log(values, step=step)
 

@@ -33,7 +33,13 @@ def test_metrics_file(reference_run):
         assert np.isfinite(val[-1][key]), key
     assert any(k.startswith("val/steer/branch/") for k in val[-1])
     assert any(k.startswith("val/steer/dataset/") for k in val[-1])
-    assert list((reference_run / "tensorboard").glob("events.out.tfevents.*"))
+    import tensorflow as tf
+    from tensorflow.core.util import event_pb2
+
+    (events,) = (reference_run / "tensorboard").glob("events.out.tfevents.*")
+    records = [event_pb2.Event.FromString(r.numpy()) for r in tf.data.TFRecordDataset(str(events))]
+    tags = [v.tag for e in records for v in e.summary.value]
+    assert tags.count("loss") == REFERENCE_STEPS and tags.count("val/steer/all") == 2
 
 
 def test_checkpoint_carries_config_statistics_tokenizer_and_stream(reference_run, session_dirs):
