@@ -85,3 +85,23 @@ def test_hf_export_greedy_decoding_matches_act(reference_run, policy, tmp_path):
                     max_new_tokens=task.action_tokenizer.num_tokens, do_sample=False, suppress_tokens=suppress)
             hf_tokens = generated[0, input_ids.shape[1]:].numpy()
             np.testing.assert_array_equal(hf_tokens, policy.act_tokens(image, instruction))
+
+
+def test_init_from_an_exported_run_restores_its_weights(reference_run, session_dirs, policy, tmp_path):
+    import jax
+
+    from cast_jax.export_hf import export
+    from cast_jax.tasks.base import build_task
+    from cast_jax.train import loop
+    from cast_jax.train import state as state_lib
+
+    from .conftest import tiny_config
+
+    out = export(str(reference_run), str(tmp_path / "hf"))
+    config = tiny_config(tmp_path / "new", session_dirs["cache"], init_from=str(out))
+    task = build_task(config)
+    run = loop.build(config, task)
+    state = state_lib.init_sharded(task.init_params, run.tx, jax.random.PRNGKey(1), False, run.shardings)
+    loaded = task.load_pretrained(state.params)
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), loaded, policy.params)
+    assert all(jax.tree.leaves(jax.tree.map(lambda a, s: a.sharding == s, loaded, run.shardings.params)))
