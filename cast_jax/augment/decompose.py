@@ -122,7 +122,13 @@ def decompose(
     return segments
 
 
-def chunk_motion(chunk: jnp.ndarray, min_step: float = 0.05) -> tuple[jnp.ndarray, jnp.ndarray]:
+# Per-step deltas shorter than this (waypoint steps; 5 cm at 0.2 m) do not move a robot (the synthetic world's
+# PD controller stops for nearer targets), so their direction is no heading: a "stop" chunk jittering by a
+# centimetre sideways must not read as a turn.
+MIN_HEADING_STEP: float = 0.25
+
+
+def chunk_motion(chunk: jnp.ndarray, min_step: float = MIN_HEADING_STEP) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Heading change and displacement of action chunks.
 
     Args:

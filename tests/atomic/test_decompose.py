@@ -178,6 +178,9 @@ def test_chunk_motion_and_band():
     assert float(chunk_motion(arc)[0]) == pytest.approx(np.pi / 2, abs=1e-5)
     bands = chunk_band(np.stack([arc, arc * [1, -1], np.zeros((8, 2))]))
     assert [ATOMIC_COMMANDS[int(b)] for b in bands] == ["turn left", "turn right", "stop"]
+    # Centimetre jitter around a standstill is no heading: still "stop", not a turn.
+    jitter = np.tile([0.0, -0.1], (8, 1))
+    assert float(chunk_motion(jitter)[0]) == 0.0 and ATOMIC_COMMANDS[int(chunk_band(jitter))] == "stop"
     # Trailing standstill does not erase the heading: the last moving step defines it.
     parked = np.concatenate([arc[:5], np.zeros((3, 2))])
     assert float(chunk_motion(parked)[0]) == pytest.approx(angles[4], abs=1e-5)

@@ -40,6 +40,7 @@ def test_train_resume_and_load(tmp_path):
     config.workdir = str(tmp_path / "run")
     config.batch_size, config.eval.batch_size, config.eval.num_batches = 12, 12, 1
     config.num_steps, config.save_interval, config.eval_interval, config.log_interval = 2, 2, 2, 1
+    config.optimizer.warmup_steps = 0
     config.checkpoint.async_save = False
     first = train(config)
     assert first["step"] == 2 and np.isfinite(first["metrics"]["loss"])
