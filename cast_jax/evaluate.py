@@ -11,7 +11,6 @@ prints the success table.
 from __future__ import annotations
 
 import argparse
-import importlib
 from pathlib import Path
 
 import numpy as np
@@ -34,15 +33,8 @@ def resolve_policy(name_or_path: str) -> Policy:
             f"unknown policy {name_or_path!r}: not a built-in ({', '.join(BUILTIN_POLICIES)}) "
             "and not a checkpoint directory"
         )
-    try:
-        policy_module = importlib.import_module("cast_jax.policy")
-    except ModuleNotFoundError as err:
-        if err.name not in ("cast_jax.policy", "cast_jax"):
-            raise
-        raise RuntimeError(
-            "checkpoint policies need the trainer's cast_jax.policy module, which is not "
-            "installed in this checkout"
-        ) from err
+    from cast_jax import policy as policy_module  # deferred: loading a run imports the model stack
+
     loaded = policy_module.load(path)
 
     def act(image: np.ndarray, instruction: str) -> np.ndarray:

@@ -85,14 +85,9 @@ def test_bad_input_errors(tmp_path):
         evaluate.resolve_policy("nonsense")
 
 
-def test_checkpoint_policy_needs_the_trainer(tmp_path):
-    try:
-        import cast_jax.policy  # noqa: F401
-    except ModuleNotFoundError:
-        with pytest.raises(RuntimeError, match="need the trainer"):
-            evaluate.resolve_policy(str(tmp_path))
-    else:
-        pytest.skip("the trainer's cast_jax.policy exists; its own tests cover loading")
+def test_a_folder_without_a_run_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint"):
+        evaluate.resolve_policy(str(tmp_path))
 
 
 def test_cli(tmp_path, capsys):
