@@ -109,18 +109,18 @@ def speed(args: argparse.Namespace) -> None:
     train_command = model_lib.encode_commands([ATOMIC_COMMANDS[i % 6] for i in range(config.batch_size)], cfg)
 
     @jax.jit
-    def step(p, opt_state, r):
-        loss, grads = jax.value_and_grad(
-            lambda q: model_lib.denoising_loss(cfg, q, train_images, train_command, actions, r).mean())(p)
+    def step(p, opt_state, batch, r):  # the batch is an argument: closed-over arrays would be constant-folded
+        loss, grads = jax.value_and_grad(lambda q: model_lib.denoising_loss(cfg, q, *batch, r).mean())(p)
         updates, opt_state = tx.update(grads, opt_state, p)
         return jax.tree.map(jnp.add, p, updates), opt_state, loss
 
+    batch = (train_images, train_command, actions)
     opt_state = tx.init(params)
-    params, opt_state, _ = step(params, opt_state, jax.random.key(1))
+    params, opt_state, _ = step(params, opt_state, batch, jax.random.key(1))
     jax.block_until_ready(params)
     t0 = time.perf_counter()
     for i in range(args.train_steps):
-        params, opt_state, loss = step(params, opt_state, jax.random.key(i))
+        params, opt_state, loss = step(params, opt_state, batch, jax.random.key(i))
     jax.block_until_ready(loss)
     rate = args.train_steps / (time.perf_counter() - t0)
     print(f"train: {rate:.2f} steps/s at batch {config.batch_size} ({rate * config.batch_size:.0f} samples/s)")
