@@ -98,11 +98,10 @@ def jax_train_step(image, tokens, mask_ar, target_only: bool):
 
 
 def jax_decode(model, params, image, tokens, cached: bool):
-    fn = decode.generate if cached else decode.generate_uncached
     prompt = jnp.asarray(tokens[:1, :PREFIX])
     mask = jnp.ones_like(prompt, bool)
-    return lambda: fn(model, params, jnp.asarray(image[:1]), prompt, mask, jnp.zeros_like(mask),
-                      max_new_tokens=NEW_TOKENS).block_until_ready()
+    return lambda: decode.generate(model, params, jnp.asarray(image[:1]), prompt, mask, jnp.zeros_like(mask),
+                                   max_new_tokens=NEW_TOKENS, use_cache=cached).block_until_ready()
 
 
 def torch_model():

@@ -31,7 +31,7 @@ def setup():
 def test_cached_greedy_equals_full_recomputation(layout):
     model, params, image, tokens, input_mask, mask_ar = _setup(layout)
     cached = decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=12)
-    full = decode.generate_uncached(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=12)
+    full = decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=12, use_cache=False)
     np.testing.assert_array_equal(cached, full)
     assert len(np.unique(np.asarray(cached))) > 3  # not a degenerate constant output
 
@@ -40,7 +40,7 @@ def test_cached_sampling_equals_full_recomputation(setup):
     model, params, image, tokens, input_mask, mask_ar = setup
     kw = dict(max_new_tokens=10, temperature=0.8, rng=jax.random.key(7))
     a = decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw)
-    b = decode.generate_uncached(model, params, image, tokens, input_mask, mask_ar, **kw)
+    b = decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw, use_cache=False)
     np.testing.assert_array_equal(a, b)
     c = decode.generate(model, params, image, tokens, input_mask, mask_ar, **{**kw, "rng": jax.random.key(8)})
     assert not np.array_equal(a, c)
