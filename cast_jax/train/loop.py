@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from tqdm import tqdm
@@ -135,7 +136,8 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
                                        config.optimizer.ema_decay > 0, run.shardings)
         state = dataclasses.replace(state, params=run.task.load_pretrained(state.params))
         if state.ema is not None:
-            state = dataclasses.replace(state, ema=state.params)
+            # A copy: the train step donates the state, and params and ema must not share buffers.
+            state = dataclasses.replace(state, ema=jax.tree.map(jnp.copy, state.params))
         log(f"initialized a fresh run in {config.workdir}")
     else:
         state = checkpoints.restore_state(manager, latest, target)

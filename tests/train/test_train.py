@@ -84,3 +84,12 @@ def test_workdir_with_an_incompatible_run(reference_run, session_dirs):
                                           r"(.|\n)*optimizer.lr: stored 0.003, now 0.1"):
         loop.train(config)
     assert (reference_run / "metrics.jsonl").read_text() == before  # nothing written, nothing lost
+
+
+def test_fresh_run_with_ema_trains_and_checkpoints_the_ema(tmp_path, session_dirs):
+    """EMA starts as a copy of the (possibly pretrained) params; the donated step must not see aliased buffers."""
+    workdir = tmp_path / "ema"
+    summary = loop.train(tiny_config(workdir, session_dirs["cache"], num_steps=3, eval_interval=100, save_interval=100,
+                                     **{"optimizer.ema_decay": 0.9, "optimizer.warmup_steps": 0}))
+    assert summary["step"] == 3
+    assert np.isfinite(list(losses(workdir).values())).all()
