@@ -14,6 +14,7 @@ The same code path serves local folders and gs:// URLs.
 from __future__ import annotations
 
 import json
+import os
 import signal
 from typing import Any
 
@@ -33,7 +34,9 @@ RESUMABLE_CHANGES = ("workdir", "num_steps", "log_interval", "eval_interval", "s
 
 
 def checkpoint_dir(workdir: str) -> epath.Path:
-    return epath.Path(workdir) / "checkpoints"
+    # Orbax needs absolute paths; a local workdir given relative to the current folder is made absolute here.
+    root = workdir if "://" in workdir else os.path.abspath(workdir)
+    return epath.Path(root) / "checkpoints"
 
 
 def make_manager(workdir: str, checkpoint: ml_collections.ConfigDict) -> ocp.CheckpointManager:

@@ -93,3 +93,14 @@ def test_fresh_run_with_ema_trains_and_checkpoints_the_ema(tmp_path, session_dir
                                      **{"optimizer.ema_decay": 0.9, "optimizer.warmup_steps": 0}))
     assert summary["step"] == 3
     assert np.isfinite(list(losses(workdir).values())).all()
+
+
+def test_relative_workdir_checkpoints(tmp_path, session_dirs, monkeypatch):
+    """`--config.workdir=runs/x` (relative, as the demo's default) must save and resume like an absolute one."""
+    monkeypatch.chdir(tmp_path)
+    config = tiny_config("runs/rel", session_dirs["cache"], num_steps=2, save_interval=1, eval_interval=100,
+                         **{"optimizer.warmup_steps": 0})
+    assert loop.train(config)["step"] == 2
+    manager = checkpoints.make_manager("runs/rel", config.checkpoint)
+    assert manager.all_steps() == [1, 2]
+    manager.close()
