@@ -30,15 +30,38 @@ from cast_jax.tasks.atomic import AtomicTask
 COLUMNS = [*ATOMIC_COMMANDS, "none"]
 
 
-def confusion(policy: AtomicPolicy, images: np.ndarray, commands: list[str], seed: int, batch: int) -> np.ndarray:
+def confusion(policy: AtomicPolicy, images: np.ndarray, masks: np.ndarray, commands: list[str], seed: int,
+              batch: int) -> np.ndarray:
     """[6, 7] counts: given command x band of the sampled chunk (last column: no band)."""
     out = np.zeros((len(ATOMIC_COMMANDS), len(COLUMNS)), int)
     for start in range(0, len(commands), batch):
-        chunk = policy.sample(images[start : start + batch], commands[start : start + batch], seed=seed + start)
+        part = slice(start, start + batch)
+        chunk = policy.sample(images[part], commands[part], seed=seed + start, image_mask=masks[part])
         bands = np.asarray(chunk_band(chunk))
-        for c, b in zip(commands[start : start + batch], bands, strict=True):
+        for c, b in zip(commands[part], bands, strict=True):
             out[ATOMIC_COMMANDS.index(c), b if b >= 0 else -1] += 1
     return out
+
+
+def held_out(task: AtomicTask, per_command: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Up to `per_command` held-out samples of each command from the validation split's ordered pass:
+    (images uint8 [N, C, h, w, 3], image_mask [N, C], command indices [N])."""
+    from cast_jax.tasks.atomic import model_batch
+
+    pipeline = task.pipeline(task.config.data.eval_split, 60, seed=0, train=False)
+    images, masks, commands = [], [], []
+    counts = np.zeros(len(ATOMIC_COMMANDS), int)
+    for raw in pipeline:
+        batch = model_batch(raw, task.model_config)
+        for i, c in enumerate(batch["command_index"]):
+            if counts[c] < per_command:
+                counts[c] += 1
+                images.append(batch["image"][i])
+                masks.append(batch["image_mask"][i])
+                commands.append(c)
+        if (counts >= per_command).all():
+            break
+    return np.stack(images), np.stack(masks), np.asarray(commands)
 
 
 def print_matrix(title: str, counts: np.ndarray) -> None:
@@ -58,20 +81,17 @@ def follow(args: argparse.Namespace) -> None:
     meta = checkpoints.restore_meta(manager, manager.latest_step())
     manager.close()
     task = AtomicTask(ml_collections.ConfigDict(meta["config"]), meta["task"])
-    data = task.split(task.config.data.eval_split, 0, 1)
+    images, masks, commands = held_out(task, args.per_command)
     policy = AtomicPolicy.load(args.workdir, method=args.method, ddim_steps=args.ddim_steps)
-    rng = np.random.default_rng(0)
-    picks = [rng.permutation(np.flatnonzero(data.commands == i))[: args.per_command] for i in range(6)]
-    own = np.concatenate(picks)
-    counts = confusion(policy, data.images[data.windows[own]], [ATOMIC_COMMANDS[c] for c in data.commands[own]],
-                       seed=1, batch=args.batch)
+    counts = confusion(policy, images, masks, [ATOMIC_COMMANDS[c] for c in commands], seed=1, batch=args.batch)
     print(f"run {args.workdir} step {meta['step']} (use_command={task.model_config.use_command}), sampler "
-          f"{args.method}; held-out samples per command: {[len(p) for p in picks]}")
+          f"{args.method}; held-out samples per command: {np.bincount(commands, minlength=6).tolist()}")
     print_matrix("own: each held-out frame with the command it executed", counts)
-    frames_all = rng.permutation(len(data.commands))[: args.per_command]
-    images = np.repeat(data.images[data.windows[frames_all]], len(ATOMIC_COMMANDS), axis=0)
-    commands = list(ATOMIC_COMMANDS) * len(frames_all)
-    counts_all = confusion(policy, images, commands, seed=2, batch=args.batch)
+    rng = np.random.default_rng(0)
+    frames_all = rng.permutation(len(commands))[: args.per_command]
+    k = len(ATOMIC_COMMANDS)
+    counts_all = confusion(policy, np.repeat(images[frames_all], k, axis=0), np.repeat(masks[frames_all], k, axis=0),
+                           list(ATOMIC_COMMANDS) * len(frames_all), seed=2, batch=args.batch)
     print_matrix(f"all: {len(frames_all)} held-out frames, each with every command", counts_all)
     share = lambda m: {c: round(float(m[i, i] / max(m[i].sum(), 1)), 3) for i, c in enumerate(ATOMIC_COMMANDS)}
     print("\n" + json.dumps({"own": share(counts), "all": share(counts_all)}))

@@ -84,22 +84,33 @@ class AtomicPolicy:
         return cls(model_lib.AtomicModelConfig.from_dict(task["model"]), jax.device_put(params),
                    task["action_bounds"], **kwargs)
 
-    def _normalized_chunks(self, params: Any, images: jax.Array, command: jax.Array, keys: jax.Array) -> jax.Array:
-        return model_lib.sample_chunks(self.config, params, images, command, keys, self.timesteps, self.eta)
+    def _normalized_chunks(self, params: Any, images: jax.Array, command: jax.Array, keys: jax.Array,
+                           image_mask: jax.Array) -> jax.Array:
+        return model_lib.sample_chunks(self.config, params, images, command, keys, self.timesteps, self.eta,
+                                       image_mask)
 
-    def sample(self, images: np.ndarray, commands: Sequence[str], seed: int) -> np.ndarray:
+    def sample(self, images: np.ndarray, commands: Sequence[str], seed: int,
+               image_mask: np.ndarray | None = None) -> np.ndarray:
         """uint8 [B, context, h, w, 3] + B commands -> float32 [B, H, 2] per-step deltas (waypoint units).
 
-        Sample i depends only on (seed, i, images[i], commands[i]): the same seed gives the same chunks,
-        and neither the batch size nor the other samples change one.
+        image_mask: bool [B, context], False for context frames that do not exist (before the start of an
+        episode); the current (last) frame must be real. None = all real.
+        Sample i depends only on (seed, i, images[i], commands[i], image_mask[i]): the same seed gives the
+        same chunks, and neither the batch size nor the other samples change one.
         """
         images = np.asarray(images)
         model_lib.check_images(images, self.config)
         command = model_lib.encode_commands(commands, self.config)
         if len(command) != images.shape[0]:
             raise ValueError(f"{len(command)} commands for {images.shape[0]} observations")
+        if image_mask is None:
+            image_mask = np.ones(images.shape[:2], bool)
+        image_mask = np.asarray(image_mask, bool)
+        if image_mask.shape != images.shape[:2] or not image_mask[:, -1].all():
+            raise ValueError(f"image_mask: expected bool {list(images.shape[:2])} with every current (last) frame "
+                             f"True, got shape {list(image_mask.shape)}")
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.arange(images.shape[0]))
-        normalized = np.asarray(self._sample(self.params, images, command, keys))
+        normalized = np.asarray(self._sample(self.params, images, command, keys, image_mask))
         return normalized * self.scale + self.center
 
     def act(self, image: np.ndarray, instruction: str, seed: int = 0) -> np.ndarray:

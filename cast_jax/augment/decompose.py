@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import ModuleType
 
 import jax.numpy as jnp
 import numpy as np
@@ -128,36 +129,40 @@ def decompose(
 MIN_HEADING_STEP: float = 0.25
 
 
-def chunk_motion(chunk: jnp.ndarray, min_step: float = MIN_HEADING_STEP) -> tuple[jnp.ndarray, jnp.ndarray]:
+def chunk_motion(
+    chunk: jnp.ndarray, min_step: float = MIN_HEADING_STEP, xp: ModuleType = jnp
+) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Heading change and displacement of action chunks.
 
     Args:
       chunk: [..., H, 2] per-step deltas in the robot frame at the chunk's start, in waypoint-spacing units.
       min_step: deltas shorter than this (steps) carry no heading; the last longer one gives the heading.
+      xp: the array module, jax.numpy (jittable) or numpy (inside tf.data, where jax would compile per shape).
     Returns: (heading change in radians, from the direction of travel at the end of the chunk; 0 if the
       chunk never moves), (straight-line displacement in waypoint steps), each [...].
     """
-    chunk = jnp.asarray(chunk, jnp.float32)
-    moving = jnp.linalg.norm(chunk, axis=-1) > min_step  # [..., H]
+    chunk = xp.asarray(chunk, xp.float32)
+    moving = xp.linalg.norm(chunk, axis=-1) > min_step  # [..., H]
     horizon = chunk.shape[-2]
-    last = horizon - 1 - jnp.argmax(moving[..., ::-1], axis=-1)  # index of the last moving step
-    step = jnp.take_along_axis(chunk, last[..., None, None], axis=-2)[..., 0, :]
-    heading = jnp.where(moving.any(-1), jnp.arctan2(step[..., 1], step[..., 0]), 0.0)
-    return heading, jnp.linalg.norm(chunk.sum(-2), axis=-1)
+    last = horizon - 1 - xp.argmax(moving[..., ::-1], axis=-1)  # index of the last moving step
+    step = xp.take_along_axis(chunk, last[..., None, None], axis=-2)[..., 0, :]
+    heading = xp.where(moving.any(-1), xp.arctan2(step[..., 1], step[..., 0]), 0.0)
+    return heading, xp.linalg.norm(chunk.sum(-2), axis=-1)
 
 
-def band_index(yaw_change: jnp.ndarray, distance: jnp.ndarray) -> jnp.ndarray:
+def band_index(yaw_change: jnp.ndarray, distance: jnp.ndarray, xp: ModuleType = jnp) -> jnp.ndarray:
     """Vectorized `command_for_motion`: index into ATOMIC_COMMANDS, or -1 where no band applies.
 
     Args:
       yaw_change: [...] radians (wrapped here).
       distance: [...] in the thresholds' units (metres, or `comparable_distance` of metres).
+      xp: the array module (see `chunk_motion`).
     """
-    dyaw = jnp.remainder(jnp.asarray(yaw_change, jnp.float32) + jnp.pi, 2 * jnp.pi) - jnp.pi
-    distance = jnp.asarray(distance, jnp.float32)
+    dyaw = xp.remainder(xp.asarray(yaw_change, xp.float32) + xp.pi, 2 * xp.pi) - xp.pi
+    distance = xp.asarray(distance, xp.float32)
     index = {c: ATOMIC_COMMANDS.index(c) for c in AtomicCommand}
-    adjust = (jnp.abs(dyaw) >= ADJUST_YAW_MIN) & (jnp.abs(dyaw) <= ADJUST_YAW_MAX)
-    return jnp.select(
+    adjust = (xp.abs(dyaw) >= ADJUST_YAW_MIN) & (xp.abs(dyaw) <= ADJUST_YAW_MAX)
+    return xp.select(
         [
             dyaw > TURN_YAW,
             dyaw < -TURN_YAW,
@@ -178,10 +183,39 @@ def band_index(yaw_change: jnp.ndarray, distance: jnp.ndarray) -> jnp.ndarray:
     )
 
 
-def chunk_band(chunk: jnp.ndarray) -> jnp.ndarray:
+def chunk_band(chunk: jnp.ndarray, xp: ModuleType = jnp) -> jnp.ndarray:
     """[..., H, 2] per-step deltas (waypoint-spacing units) -> [...] command index of the chunk's motion, or -1.
 
     Distances are read in step units (REFERENCE_SPACING), as `decompose(..., waypoint_spacing=s)` does.
     """
-    heading, steps = chunk_motion(chunk)
-    return band_index(heading, steps * REFERENCE_SPACING)
+    heading, steps = chunk_motion(chunk, xp=xp)
+    return band_index(heading, steps * REFERENCE_SPACING, xp=xp)
+
+
+def frame_labels(
+    positions: np.ndarray, yaws: np.ndarray, targets: np.ndarray, *, waypoint_spacing: float | None
+) -> np.ndarray:
+    """The atomic command of every frame of one trajectory as a training sample: [N] int32 index into
+    ATOMIC_COMMANDS, -1 for frames that are no sample.
+
+    Frame t is a sample of segment s (from `decompose`) when t is one of s.frames, its chunk (the *source
+    trajectory's* next H steps, which may run past the segment's end) lies inside the recording, and the
+    chunk's own band (`chunk_band`) is s's command: the chunk is what the policy will be asked to produce
+    for that command. Unlike windows that must fit inside a segment, this gives a 3-step turn 3 samples.
+
+    Args:
+      positions: [N, 2] metres; yaws: [N] radians.
+      targets: [N, H, 2] per-step deltas of every frame in waypoint-spacing units
+        (cast_jax.data.trajectory.navigation_targets).
+      waypoint_spacing: metres per step, for `decompose`'s distance thresholds.
+    """
+    n, horizon = targets.shape[:2]
+    labels = np.full(n, -1, np.int32)
+    for seg in decompose(positions, yaws, waypoint_spacing=waypoint_spacing):
+        frames = np.arange(seg.start, min(seg.end, n - horizon))  # chunks must lie inside the recording
+        labels[frames] = ATOMIC_COMMANDS.index(seg.command)
+    sample = labels >= 0
+    if sample.any():
+        bands = chunk_band(targets[sample], xp=np)
+        labels[np.flatnonzero(sample)[bands != labels[sample]]] = -1
+    return labels

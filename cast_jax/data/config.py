@@ -7,6 +7,8 @@ import enum
 from collections.abc import Callable
 from typing import Any, Literal
 
+from cast_jax.atomic_commands import ATOMIC_COMMANDS
+
 OnBad = Literal["error", "skip"]
 
 
@@ -16,11 +18,14 @@ class Normalization(enum.StrEnum):
     NONE: unchanged (navigation targets are already divided by the waypoint spacing).
     NORMAL: (x - mean) / std.
     BOUNDS: p01 -> -1, p99 -> +1 (values beyond are clipped by the action tokenizer; counted).
+    MINMAX: min -> -1, max -> +1: nothing is clipped (diffusion policies, whose samples live in [-1, 1]
+      and must reach the sharpest turn in the data).
     """
 
     NONE = "none"
     NORMAL = "normal"
     BOUNDS = "bounds"
+    MINMAX = "minmax"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +49,9 @@ class DataSource:
         segments); otherwise they are bad input (an error, or a counted skip).
       allow_empty_instruction: train episodes without any instruction on an empty prompt; otherwise they
         are dropped (counted, it is normal for partly labeled data).
+      atomic_command: one of cast_jax.atomic_commands.ATOMIC_COMMANDS: keep only the frames that are
+        training samples of this command (`cast_jax.augment.decompose.frame_labels`, from odometry) and
+        make it their instruction; navigation sources only. One source per command gives label balance.
     """
 
     name: str
@@ -57,6 +65,12 @@ class DataSource:
     waypoint_spacing: float | None = None
     allow_short_episodes: bool = False
     allow_empty_instruction: bool = False
+    atomic_command: str = ""
+
+    def __post_init__(self):
+        if self.atomic_command and self.atomic_command not in ATOMIC_COMMANDS:
+            raise ValueError(f"dataset {self.name!r}: atomic_command {self.atomic_command!r} is not one of "
+                             f"{list(ATOMIC_COMMANDS)}")
 
     @property
     def group(self) -> str:

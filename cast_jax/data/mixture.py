@@ -23,15 +23,15 @@ def mix(datasets: Sequence[tf.data.Dataset], probabilities: np.ndarray, *, seed:
     infinite (the pipeline repeats episodes before numbering them, so per-episode seeds keep advancing
     from one epoch to the next).
 
-    Evaluation: every source once, one after the other, in order (deterministic full pass).
+    Evaluation: every source once, round robin (one element of each source in turn, skipping exhausted
+    ones) until all are exhausted: a deterministic full pass whose every batch covers every source while
+    it lasts, with no source waiting for another to finish.
     """
     if len(datasets) == 1:
         return datasets[0]
     if not train:
-        out = datasets[0]
-        for ds in datasets[1:]:
-            out = out.concatenate(ds)
-        return out
+        turns = tf.data.Dataset.range(len(datasets)).repeat()
+        return tf.data.Dataset.choose_from_datasets(list(datasets), turns, stop_on_empty_dataset=False)
     return tf.data.Dataset.sample_from_datasets(
         list(datasets), weights=[float(p) for p in probabilities], seed=seed,
         stop_on_empty_dataset=False,

@@ -4,6 +4,7 @@ Stage order (each stage is a module of this package)::
 
     per source:  read this host's records (rlds.host_split) -> keep wanted branches -> stack steps
                  -> standardize (rlds) -> validate (error, or counted skip) -> targets + masks
+                 -> atomic labels (a source with `atomic_command`: only that command's frames)
                  -> normalize with the source's statistics group (statistics) -> training frames
                  (trajectory) -> interleave `episode_buffer` episodes into a frame stream
     all sources: weighted mix (mixture) -> shuffle frames while images are encoded
@@ -55,6 +56,18 @@ class _Source:
                 f"dataset {spec.display_name!r}: no split {split_name!r} (has {sorted(self.builder.info.splits)})"
             )
         self.unnormalized_dims = tuple(sorted({*self.standardizer.unnormalized_dims, *config.unnormalized_dims}))
+        if spec.atomic_command and self.standardizer.kind != "navigation":
+            raise ValueError(f"dataset {spec.display_name!r}: atomic_command needs navigation targets (odometry), "
+                             f"but standardizer {self.standardizer.name!r} gives {self.standardizer.kind!r} actions")
+
+    def select_frames(self, traj: dict[str, tf.Tensor], raw_targets: tf.Tensor) -> tuple[dict[str, tf.Tensor],
+                                                                                          tf.Tensor | None]:
+        """(trajectory, frame mask or None): with `atomic_command`, only that command's samples, labeled by it."""
+        command = self.spec.atomic_command
+        if not command:
+            return traj, None
+        mask = trajectory.atomic_frames(traj["position"], traj["yaw"], traj["waypoint_spacing"], raw_targets, command)
+        return {**traj, "instructions": tf.constant([command])}, mask
 
     def fingerprint(self) -> dict[str, Any]:
         info = self.builder.info
@@ -75,6 +88,7 @@ class _Source:
             "require_full_chunk": config.trajectory.require_full_chunk,
             "allow_short_episodes": self.spec.allow_short_episodes,
             "allow_empty_instruction": self.spec.allow_empty_instruction,
+            "atomic_command": self.spec.atomic_command,
             "on_bad_episode": config.on_bad_episode,
         }
 
@@ -194,7 +208,7 @@ class DataPipeline:
             horizon=cfg.trajectory.horizon, allow_short=spec.allow_short_episodes, on_bad=cfg.on_bad_episode,
             counter=counter,
         )
-        if not spec.allow_empty_instruction:
+        if not (spec.allow_empty_instruction or spec.atomic_command):  # atomic labels replace instructions
             ds = ds.filter(lambda traj: _has_instruction(traj, source.index, counter))
         return ds.enumerate().map(
             lambda i, traj: (tf.stack([tf.constant(seed, tf.int64), i]), traj)
@@ -244,6 +258,9 @@ class DataPipeline:
                 def per_episode(seed, traj, source=source):
                     targets, mask = self._targets(source, traj)
                     train = trajectory.train_frame_mask(traj["observed"], mask, traj["branch_index"], cfg.trajectory)
+                    _, selected = source.select_frames(traj, targets)
+                    if selected is not None:
+                        train &= selected
                     return tf.boolean_mask(targets, train), tf.boolean_mask(mask, train)
 
                 ds = self._trajectories(source, full=True, counter=counter)
@@ -274,12 +291,14 @@ class DataPipeline:
 
         def to_frames(seed, traj):
             targets, mask = self._targets(source, traj)
+            traj, selected = source.select_frames(traj, targets)
             targets = statistics.normalize(targets, center, scale)
             if clip:
                 targets = tf.clip_by_value(targets, -1.0, 1.0)
             targets = tf.where(mask[..., None], targets, 0.0)  # padded steps are exactly 0 after normalizing
             out = trajectory.frames_of_trajectory(
-                traj, targets, mask, cfg.trajectory, seed, allow_empty_instruction=source.spec.allow_empty_instruction
+                traj, targets, mask, cfg.trajectory, seed, allow_empty_instruction=source.spec.allow_empty_instruction,
+                frame_mask=selected,
             )
             out["dataset_id"] = tf.fill(tf.shape(out["frame_index"]), tf.constant(source.index, tf.int32))
             return out

@@ -67,13 +67,15 @@ class ActionStatistics:
         if d.get("version") != STATS_VERSION:
             raise ValueError(f"statistics version {d.get('version')} != {STATS_VERSION}")
         arrays = {k: np.asarray(d[k], np.float64) for k in ("mean", "std", "min", "max", "p01", "p99")}
+        clip = {k: np.asarray(v, np.float64) for k, v in d["clip_fraction"].items()}
+        clip.setdefault(Normalization.MINMAX.value, np.zeros_like(arrays["min"]))  # by definition; older files lack it
         return cls(
             **arrays,
             count=int(d["count"]),
             num_frames=int(d["num_frames"]),
             num_episodes=int(d["num_episodes"]),
             frames_per_source={str(k): int(v) for k, v in d["frames_per_source"].items()},
-            clip_fraction={k: np.asarray(v, np.float64) for k, v in d["clip_fraction"].items()},
+            clip_fraction=clip,
             key=str(d.get("key", "")),
         )
 
@@ -88,6 +90,8 @@ def degenerate_dims(stats: ActionStatistics, mode: Normalization, eps: float = 1
         return stats.std < eps
     if mode is Normalization.BOUNDS:
         return (stats.p99 - stats.p01) < eps
+    if mode is Normalization.MINMAX:
+        return (stats.max - stats.min) < eps
     return np.zeros(stats.dim, bool)
 
 
@@ -105,6 +109,8 @@ def affine_params(
         center, scale = np.zeros(d), np.ones(d)
     elif mode is Normalization.NORMAL:
         center, scale = stats.mean.copy(), stats.std.copy()
+    elif mode is Normalization.MINMAX:
+        center, scale = (stats.max + stats.min) / 2, (stats.max - stats.min) / 2
     else:
         center, scale = (stats.p99 + stats.p01) / 2, (stats.p99 - stats.p01) / 2
     degenerate = degenerate_dims(stats, mode)
@@ -204,7 +210,8 @@ def compute_statistics(
     for mode in Normalization:
         center, scale = affine_params(partial, mode, unnormalized_dims)
         clip[mode.value] = (np.abs(normalize(sample, center, scale)) > 1).mean(0)
-    for mode, name in ((Normalization.NORMAL, "std"), (Normalization.BOUNDS, "p99 - p01")):
+    for mode, name in ((Normalization.NORMAL, "std"), (Normalization.BOUNDS, "p99 - p01"),
+                       (Normalization.MINMAX, "max - min")):
         bad = np.flatnonzero(degenerate_dims(partial, mode))
         if bad.size:
             log.warning("%s: dimensions %s have %s ~ 0; %s normalization only centres them",

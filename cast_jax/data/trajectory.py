@@ -1,14 +1,18 @@
 """Per-episode transforms (pure TF functions over one trajectory of T steps): targets, masks, windows.
 
 Order inside `frames_of_trajectory`: action targets + padding masks -> which frames train (observed
-start, counterfactual rule, subsampling) -> instruction per frame -> observation window -> one record
-per training frame. Normalization is applied by the caller between targets and frames.
+start, counterfactual rule, the caller's frame mask, e.g. `atomic_frames`, subsampling) -> instruction
+per frame -> observation window -> one record per training frame. Normalization is applied by the caller
+between targets and frames.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import tensorflow as tf
 
+from cast_jax.atomic_commands import ATOMIC_COMMANDS
+from cast_jax.augment import decompose
 from cast_jax.data.config import TrajectoryConfig
 
 Tensor = tf.Tensor
@@ -71,6 +75,20 @@ def train_frame_mask(
     return mask
 
 
+def atomic_frames(position: Tensor, yaw: Tensor, spacing: Tensor, targets: Tensor, command: str) -> Tensor:
+    """[T] bool: frames that are training samples of atomic `command` (decompose.frame_labels on odometry).
+
+    Args:
+      position: [T, 2] metres; yaw: [T]; spacing: [] metres per step; targets: [T, H, 2] raw navigation
+        targets (waypoint-spacing units, before normalization).
+    """
+    def labels(p: np.ndarray, y: np.ndarray, s: np.ndarray, tg: np.ndarray) -> np.ndarray:
+        return decompose.frame_labels(p, y.reshape(-1), tg, waypoint_spacing=float(s))
+
+    out = tf.numpy_function(labels, [position, yaw, spacing, targets], tf.int32, stateful=False)
+    return tf.ensure_shape(out, [None]) == ATOMIC_COMMANDS.index(command)
+
+
 def subsample_frames(mask: Tensor, max_frames: int | None, seed: Tensor) -> Tensor:
     """Keeps a seeded uniform choice of at most `max_frames` of the True frames of `mask` [T]."""
     if max_frames is None:
@@ -113,6 +131,7 @@ def frames_of_trajectory(
     seed: Tensor,
     *,
     allow_empty_instruction: bool,
+    frame_mask: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """All training frames of one trajectory, each a record with a leading [N] axis.
 
@@ -120,6 +139,7 @@ def frames_of_trajectory(
       traj: a standardized trajectory (cast_jax.data.rlds).
       targets: [T, H, D] normalized targets; target_mask [T, H].
       seed: [2] stateless seed of this episode (instruction choice, subsampling).
+      frame_mask: [T] bool, further frames to leave out (before subsampling), e.g. `atomic_frames`.
     Returns (N = number of training frames):
       image [N, W] string, image_mask [N, W] bool, instruction [N] string, actions [N, H, D] float32,
       action_mask [N, H] bool, frame_index [N] int32, episode_id [N] string, branch_id [N] int32.
@@ -127,6 +147,8 @@ def frames_of_trajectory(
     num_steps = tf.shape(traj["observed"])[0]
     seeds = tf.random.experimental.stateless_split(seed, 2)
     mask = train_frame_mask(traj["observed"], target_mask, traj["branch_index"], config)
+    if frame_mask is not None:
+        mask &= frame_mask
     mask = subsample_frames(mask, config.max_frames_per_episode, seeds[0])
     instruction, has_instruction = sample_instructions(traj["instructions"], num_steps, seeds[1])
     if not allow_empty_instruction:

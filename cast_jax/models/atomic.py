@@ -4,7 +4,7 @@
         unfolded back) --> frame tokens [B, T, D]
     command ids [B] (learned embedding per atomic command) or UTF-8 bytes [B, L] (byte transformer)
         --> command token [B, 1, D]
-    [frame tokens; command token] + positions --> transformer --> mean --> context [B, D]
+    [frame tokens; command token] + positions --> transformer (missing frames masked) --> mean --> context [B, D]
     noisy chunk x_t [B, H, A], timestep t [B], context --> 1-D temporal UNet (FiLM) or MLP-ResNet --> noise [B, H, A]
 
 Every layer acts on one sample at a time (GroupNorm/LayerNorm, no batch statistics), so a sample never
@@ -202,12 +202,16 @@ class CommandEncoder(nn.Module):
 
 
 class ContextEncoder(nn.Module):
-    """Frames [B, T, *image_size, 3] (preprocessed) + command -> context vector [B, D]."""
+    """Frames [B, T, *image_size, 3] (preprocessed) + command -> context vector [B, D].
+
+    `image_mask` [B, T] (True = real frame) hides context frames missing before an episode's start (or
+    dropped) from attention and from the pooled context; None = all real.
+    """
 
     config: AtomicModelConfig
 
     @nn.compact
-    def __call__(self, frames: jax.Array, command: jax.Array) -> jax.Array:
+    def __call__(self, frames: jax.Array, command: jax.Array, image_mask: jax.Array | None = None) -> jax.Array:
         cfg = self.config
         b, t = frames.shape[:2]
         features = EfficientNet(cfg.encoder_config, name="encoder")(frames.reshape(b * t, *frames.shape[2:]))
@@ -215,9 +219,13 @@ class ContextEncoder(nn.Module):
         command_token = CommandEncoder(cfg, name="command")(command)[:, None]
         x = jnp.concatenate([frame_tokens, command_token], axis=1)
         x = x + self.param("positions", nn.initializers.normal(0.02), (t + 1, cfg.embed_dim))
+        if image_mask is None:
+            image_mask = jnp.ones((b, t), bool)
+        mask = jnp.concatenate([image_mask.astype(bool), jnp.ones((b, 1), bool)], axis=1)  # the command is real
         for i in range(cfg.fusion_layers):
-            x = TransformerBlock(cfg.fusion_heads, name=f"fusion{i}")(x)
-        return nn.LayerNorm(name="fusion_norm")(x).mean(axis=1)
+            x = TransformerBlock(cfg.fusion_heads, name=f"fusion{i}")(x, mask)
+        w = mask[..., None].astype(x.dtype)
+        return (nn.LayerNorm(name="fusion_norm")(x) * w).sum(1) / w.sum(1)
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -316,15 +324,16 @@ class AtomicPolicyNet(nn.Module):
         else:
             self.denoiser = MLPResNet(cfg.mlp_width, cfg.mlp_blocks)
 
-    def encode(self, frames: jax.Array, command: jax.Array) -> jax.Array:
-        return self.context_encoder(frames, command)
+    def encode(self, frames: jax.Array, command: jax.Array, image_mask: jax.Array | None = None) -> jax.Array:
+        return self.context_encoder(frames, command, image_mask)
 
     def denoise(self, x: jax.Array, t: jax.Array, context: jax.Array) -> jax.Array:
         temb = self.time_mlp[1](mish(self.time_mlp[0](timestep_embedding(t, self.config.time_embed_dim))))
         return self.denoiser(x, jnp.concatenate([temb, context], axis=-1))
 
-    def __call__(self, frames: jax.Array, command: jax.Array, x: jax.Array, t: jax.Array) -> jax.Array:
-        return self.denoise(x, t, self.encode(frames, command))
+    def __call__(self, frames: jax.Array, command: jax.Array, x: jax.Array, t: jax.Array,
+                 image_mask: jax.Array | None = None) -> jax.Array:
+        return self.denoise(x, t, self.encode(frames, command, image_mask))
 
 
 # --- pure functions of (params, batch) ------------------------------------------------------------------
@@ -350,9 +359,11 @@ def init_params(config: AtomicModelConfig, rng: jax.Array) -> Any:
 
 
 def denoising_loss(
-    config: AtomicModelConfig, params: Any, images: jax.Array, command: jax.Array, actions: jax.Array, rng: jax.Array
+    config: AtomicModelConfig, params: Any, images: jax.Array, command: jax.Array, actions: jax.Array, rng: jax.Array,
+    image_mask: jax.Array | None = None,
 ) -> jax.Array:
-    """Per-sample epsilon-prediction loss [B]: images uint8 [B, T, h, w, 3], actions [B, H, A] in [-1, 1]."""
+    """Per-sample epsilon-prediction loss [B]: images uint8 [B, T, h, w, 3], actions [B, H, A] in [-1, 1],
+    image_mask [B, T] bool (None = every frame real)."""
     model = AtomicPolicyNet(config)
     schedule = diffusion.squared_cosine_schedule(config.diffusion_steps)
     t_rng, noise_rng = jax.random.split(rng)
@@ -360,7 +371,7 @@ def denoising_loss(
     t = jax.random.randint(t_rng, (b,), 0, schedule.num_steps)
     noise = jax.random.normal(noise_rng, actions.shape, jnp.float32)
     x_t = diffusion.add_noise(schedule, actions, noise, t)
-    predicted = model.apply({"params": params}, preprocess_images(images, config), command, x_t, t)
+    predicted = model.apply({"params": params}, preprocess_images(images, config), command, x_t, t, image_mask)
     return jnp.mean((predicted - noise) ** 2, axis=(1, 2))
 
 
@@ -372,10 +383,13 @@ def sample_chunks(
     keys: jax.Array,
     timesteps: np.ndarray,
     eta: float,
+    image_mask: jax.Array | None = None,
 ) -> jax.Array:
-    """Normalized action chunks [B, H, A] in [-1, 1], one per-sample key each ([B] keys)."""
+    """Normalized action chunks [B, H, A] in [-1, 1], one per-sample key each ([B] keys); image_mask as in
+    `denoising_loss`."""
     model = AtomicPolicyNet(config)
     schedule = diffusion.squared_cosine_schedule(config.diffusion_steps)
-    context = model.apply({"params": params}, preprocess_images(images, config), command, method=AtomicPolicyNet.encode)
+    context = model.apply({"params": params}, preprocess_images(images, config), command, image_mask,
+                          method=AtomicPolicyNet.encode)
     denoise = lambda x, t: model.apply({"params": params}, x, t, context, method=AtomicPolicyNet.denoise)
     return diffusion.sample(denoise, schedule, keys, (config.horizon, config.action_dim), timesteps, eta)

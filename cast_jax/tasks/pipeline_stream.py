@@ -9,7 +9,7 @@ stream file was pruned resumes with a fresh stream and says so.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import ml_collections
@@ -55,18 +55,24 @@ def pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size
 
 
 class PipelineStream:
-    """A DataPipeline whose position survives restarts (see the module docstring)."""
+    """A DataPipeline whose position survives restarts (see the module docstring).
 
-    def __init__(self, pipeline: DataPipeline, state_dir: str | None, keep: int):
+    `to_batch` maps each pipeline batch to the task's batch (e.g. instructions to command ids); the
+    default keeps the numeric arrays (strings cannot go to a device).
+    """
+
+    def __init__(self, pipeline: DataPipeline, state_dir: str | None, keep: int,
+                 to_batch: Callable[[dict[str, np.ndarray]], Batch] | None = None):
         self.pipeline = pipeline
         self.state_dir = epath.Path(state_dir) / f"process_{pipeline.process_index}" if state_dir else None
         self.keep = keep
+        self.to_batch = to_batch or numeric_arrays
         self._count = 0
 
     def __iter__(self) -> Iterator[Batch]:
         for batch in self.pipeline:
             self._count += 1
-            yield {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype != object}
+            yield self.to_batch(batch)
 
     def get_state(self) -> dict[str, Any]:
         if self.state_dir is None:
@@ -93,6 +99,10 @@ class PipelineStream:
             prefix = index.name[: -len(".index")]
             for f in self.state_dir.glob(prefix + "*"):
                 f.unlink()
+
+
+def numeric_arrays(batch: dict[str, np.ndarray]) -> Batch:
+    return {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype != object}
 
 
 def normalization_entries(pipeline: DataPipeline, metres_per_unit: float) -> list[dict[str, Any]]:

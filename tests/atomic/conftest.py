@@ -1,11 +1,17 @@
-"""Fixtures of the atomic-policy tests: a tiny model config and its parameters."""
+"""Fixtures of the atomic-policy tests: a tiny model config, its parameters and a small RLDS dataset."""
 
 from __future__ import annotations
 
 import jax
+import numpy as np
 import pytest
 
 from cast_jax.models.atomic import AtomicModelConfig, init_params
+
+# (turn rate rad/step, speed m/step, steps) of the behaviours the test episodes are made of.
+BEHAVIOURS = {"forward": (0.0, 0.2, 12), "left": (0.3, 0.2, 6), "right": (-0.3, 0.2, 6),
+              "gentle left": (0.04, 0.2, 12), "gentle right": (-0.04, 0.2, 12), "still": (0.0, 0.0, 12)}
+SPACING = 0.2
 
 
 def tiny_model_config(**overrides) -> AtomicModelConfig:
@@ -26,3 +32,57 @@ def tiny_config() -> AtomicModelConfig:
 @pytest.fixture(scope="session")
 def tiny_params(tiny_config):
     return init_params(tiny_config, jax.random.key(0))
+
+
+def behaviour_episode(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Every behaviour once, in a random order, then 10 straight steps: positions [N, 2], yaws [N]."""
+    order = rng.permutation(list(BEHAVIOURS))
+    parts = [BEHAVIOURS[b] for b in order] + [(0.0, SPACING, 10)]
+    rates = np.concatenate([np.full(n, r) for r, _, n in parts])
+    speeds = np.concatenate([np.full(n, v) for _, v, n in parts])
+    yaws = rng.uniform(-3, 3) + np.concatenate([[0.0], np.cumsum(rates)])
+    steps = np.stack([np.cos(yaws[:-1]), np.sin(yaws[:-1])], -1) * speeds[:, None]
+    return np.concatenate([np.zeros((1, 2)), np.cumsum(steps, 0)]), np.angle(np.exp(1j * yaws))
+
+
+def frame_image(episode: int, frame: int, size: int = 32) -> np.ndarray:
+    """A flat image tagging (episode, frame): red = 3 * frame, green = 20 * episode (JPEG keeps flat colours)."""
+    image = np.zeros((size, size, 3), np.uint8)
+    image[..., 0], image[..., 1] = (3 * frame) % 256, (20 * episode) % 256
+    return image
+
+
+NUM_TRAIN, NUM_VAL = 8, 4
+
+
+def behaviour_episodes(seed: int = 0) -> dict[str, list[tuple[str, np.ndarray, np.ndarray]]]:
+    """{split: [(episode id, positions, yaws)]} of the "behaviours" dataset."""
+    rng = np.random.default_rng(seed)
+    out, k = {}, 0
+    for split, n in (("train", NUM_TRAIN), ("val", NUM_VAL)):
+        out[split] = []
+        for _ in range(n):
+            out[split].append((f"ep{k}", *behaviour_episode(rng)))
+            k += 1
+    return out
+
+
+def write_behaviour_dataset(root, seed: int = 0) -> str:
+    """A CAST-schema dataset "behaviours" (train/val) whose episodes hold samples of all six commands."""
+    from cast_jax.data import schema
+
+    splits = {}
+    for split, episodes in behaviour_episodes(seed).items():
+        splits[split] = [
+            schema.hindsight_episode(
+                name, "sim_office", [schema.encode_image(frame_image(int(name[2:]), i)) for i in range(len(yaws))],
+                positions, yaws, (), SPACING)
+            for name, positions, yaws in episodes]
+    schema.write_episodes(root, "behaviours", splits)
+    return str(root)
+
+
+@pytest.fixture(scope="session")
+def behaviour_data(tmp_path_factory) -> str:
+    """data_dir of the "behaviours" dataset (built once per test session)."""
+    return write_behaviour_dataset(tmp_path_factory.mktemp("atomic_tfds"))

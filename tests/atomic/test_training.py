@@ -5,29 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cast_jax.data import schema
-from cast_jax.data.testing import random_walk
-
 from .conftest import tiny_model_config
 
 
-def write_dataset(root, num_train=6, num_val=2, frames=60, size=32):
-    """Random-walk episodes with noise images: every command band is visited by the walk's turns."""
-    rng = np.random.default_rng(0)
-    splits = {}
-    for split, n in (("train", num_train), ("val", num_val)):
-        episodes = []
-        for k in range(n):
-            positions, yaws = random_walk(rng, frames, 0.2)
-            images = [schema.encode_image(rng.integers(0, 256, (size, size, 3), np.uint8)) for _ in range(frames)]
-            episodes.append(schema.hindsight_episode(f"{split}{k}", "sim_office", images, positions, yaws, (), 0.2))
-        splits[split] = episodes
-    schema.write_episodes(root, "walks", splits)
-    return str(root)
-
-
 @pytest.mark.slow
-def test_train_resume_and_load(tmp_path):
+def test_train_resume_and_load(tmp_path, behaviour_data):
     from cast_jax.atomic_policy import AtomicPolicy
     from cast_jax.train.loop import train
     from configs.atomic import get_config
@@ -35,9 +17,9 @@ def test_train_resume_and_load(tmp_path):
     config = get_config("tiny")
     small = tiny_model_config().to_dict()
     config.model.update({k: tuple(v) if isinstance(v, list) else v for k, v in small.items() if k in config.model})
-    config.data.source, config.data.name = "rlds", "walks"
-    config.data.data_dir = write_dataset(tmp_path / "tfds")
-    config.workdir = str(tmp_path / "run")
+    config.data.source, config.data.name, config.data.data_dir = "rlds", "behaviours", behaviour_data
+    config.data.shuffle_buffer, config.data.num_threads = 200, 1
+    config.workdir, config.cache_dir = str(tmp_path / "run"), str(tmp_path / "cache")
     config.batch_size, config.eval.batch_size, config.eval.num_batches = 12, 12, 1
     config.num_steps, config.save_interval, config.eval_interval, config.log_interval = 2, 2, 2, 1
     config.optimizer.warmup_steps = 0
