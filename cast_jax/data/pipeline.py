@@ -307,9 +307,28 @@ class DataPipeline:
         ds = ds.map(to_frames, num_parallel_calls=cfg.num_threads, deterministic=True)
         if not self.train:
             return ds.unbatch()
+        ds = self._fail_if_never_any_frame(ds, source)
         return ds.interleave(
             tf.data.Dataset.from_tensor_slices, cycle_length=cfg.episode_buffer, block_length=1
         )
+
+    def _fail_if_never_any_frame(self, ds: tf.data.Dataset, source: _Source) -> tf.data.Dataset:
+        """Per-episode frame records of a repeated source, failing (with the source and host named) after more
+        consecutive episodes without a frame than two passes over the whole split hold: this host's share has
+        no frame at all, and the mixture would otherwise wait for one forever."""
+        split = str(source.spec.split)
+        limit = 2 * source.builder.info.splits[split.split("[")[0]].num_examples + 1
+        message = (f"{rlds.BAD_EPISODE_TAG} dataset {source.spec.display_name!r}: host {self.process_index} of "
+                   f"{self.process_count} has no training frame in its share of split {split!r}; use fewer hosts, "
+                   "more episodes, or drop this source")
+
+        def check(empty_run: tf.Tensor, frames: dict[str, tf.Tensor]):
+            run = tf.where(tf.size(frames["frame_index"]) > 0, tf.constant(0, tf.int64), empty_run + 1)
+            with tf.control_dependencies([tf.debugging.assert_less(run, tf.constant(limit, tf.int64),
+                                                                   message=message)]):
+                return tf.identity(run), frames
+
+        return ds.scan(tf.constant(0, tf.int64), check)
 
     def _build(self) -> tf.data.Dataset:
         cfg = self.config

@@ -209,7 +209,7 @@ def compute_statistics(
     clip = {}
     for mode in Normalization:
         center, scale = affine_params(partial, mode, unnormalized_dims)
-        clip[mode.value] = (np.abs(normalize(sample, center, scale)) > 1).mean(0)
+        clip[mode.value] = (np.abs(normalize(sample, center, scale)) > 1 + 1e-6).mean(0)  # not float round-off
     for mode, name in ((Normalization.NORMAL, "std"), (Normalization.BOUNDS, "p99 - p01"),
                        (Normalization.MINMAX, "max - min")):
         bad = np.flatnonzero(degenerate_dims(partial, mode))

@@ -39,6 +39,24 @@ def test_same_seed_same_chunks_and_batch_size_does_not_change_a_chunk(policy, ti
     np.testing.assert_allclose(policy.sample(other, ["turn left", "stop", "stop", "stop"], seed=3)[0], a[0], atol=1e-5)
 
 
+def test_masked_context_frames_do_not_matter(policy, tiny_config):
+    # At an episode's start the past frames do not exist: masked, their pixels must not change the chunk.
+    images = frames(tiny_config, 2)
+    mask = np.array([[False, True], [True, True]])
+    a = policy.sample(images, ["turn left", "stop"], seed=1, image_mask=mask)
+    other = images.copy()
+    other[0, 0] = 255 - other[0, 0]
+    b = policy.sample(other, ["turn left", "stop"], seed=1, image_mask=mask)
+    np.testing.assert_allclose(b, a, atol=1e-5)
+    # Unmasked, the past frame is seen.
+    assert np.abs(policy.sample(other, ["turn left", "stop"], seed=1)[0]
+                  - policy.sample(images, ["turn left", "stop"], seed=1)[0]).max() > 1e-4
+    with pytest.raises(ValueError, match="image_mask"):
+        policy.sample(images, ["stop", "stop"], seed=0, image_mask=np.array([[True, False], [True, True]]))
+    with pytest.raises(ValueError, match="image_mask"):
+        policy.sample(images, ["stop", "stop"], seed=0, image_mask=np.ones((2, 3), bool))
+
+
 def test_act_is_sample_of_one(policy, tiny_config):
     images = frames(tiny_config, 1)
     np.testing.assert_array_equal(policy.act(images[0], "turn right", seed=5),

@@ -170,3 +170,22 @@ def test_bad_data_is_named(task, behaviour_data, tmp_path):
     schema.write_episodes(tmp_path / "straight", "straight", {"train": [episode], "val": [episode]})
     with pytest.raises(ConfigError, match=r"straight/turn left.*no training frames"):
         AtomicTask(task_config(str(tmp_path / "straight"), tmp_path, name="straight")).action_bounds()
+
+
+def test_a_host_without_samples_of_a_command_fails_instead_of_waiting_forever(tmp_path):
+    from cast_jax.data import schema
+    from cast_jax.data.rlds import BadEpisodeError
+    from cast_jax.tasks.atomic import AtomicTask
+
+    blank = schema.encode_image(np.zeros((32, 32, 3), np.uint8))
+    turning = [schema.hindsight_episode(name, "sim_office", [blank] * len(yaws), positions, yaws, (), SPACING)
+               for name, positions, yaws in behaviour_episodes()["train"][:4]]
+    line = np.arange(40) * SPACING
+    straight = [schema.hindsight_episode(f"straight{k}", "sim_office", [blank] * 40, np.stack([line, 0 * line], -1),
+                                         0 * line, (), SPACING) for k in range(4)]
+    # Host 0 reads the first four records (every command), host 1 the straight ones (only "go forward").
+    schema.write_episodes(tmp_path / "tfds", "split_hosts", {"train": turning + straight, "val": turning})
+    task = AtomicTask(task_config(str(tmp_path / "tfds"), tmp_path, name="split_hosts"))
+    next(iter(task.train_stream(0, 2)))
+    with pytest.raises(BadEpisodeError, match=r"split_hosts/turn left.*host 1 of 2 has no training frame"):
+        next(iter(task.train_stream(1, 2)))

@@ -141,6 +141,21 @@ def test_statistics_are_exact_below_the_reservoir():
     np.testing.assert_allclose(statistics.normalize(flat, center, scale)[:, 2], 0, atol=1e-12)
 
 
+def test_minmax_normalization_maps_the_extremes_onto_the_unit_box_and_clips_nothing():
+    rng = np.random.default_rng(3)
+    values = rng.standard_t(2, (400, 4, 2)) * [1.0, 3.0] + [0.5, 0.0]  # heavy tails: BOUNDS clips some
+    st_ = statistics.compute_statistics(_chunks(values, np.ones((400, 4), bool), 100), dim=2, source_labels=["a", "b"])
+    center, scale = statistics.affine_params(st_, Normalization.MINMAX)
+    x = statistics.normalize(values.reshape(-1, 2), center, scale)
+    np.testing.assert_allclose(x.min(0), -1.0, atol=1e-6)
+    np.testing.assert_allclose(x.max(0), 1.0, atol=1e-6)
+    assert (st_.clip_fraction["minmax"] == 0).all() and (st_.clip_fraction["bounds"] > 0).all()
+    # Statistics written before MINMAX existed still load (nothing is clipped by definition).
+    old = st_.to_json()
+    del old["clip_fraction"]["minmax"]
+    assert (statistics.ActionStatistics.from_json(old).clip_fraction["minmax"] == 0).all()
+
+
 def test_statistics_reservoir_estimates_quantiles_of_large_data():
     rng = np.random.default_rng(1)
     values = rng.uniform(0, 1, (20000, 2, 1))
@@ -284,6 +299,15 @@ def test_mixture_matches_its_weights(weights, seed):
     draws = np.fromiter(mixture.mix(sources, probs, seed=seed, train=True).take(n).as_numpy_iterator(), np.int64)
     for i, p in enumerate(probs):
         assert abs((draws == i).mean() - p) < 5 * np.sqrt(p * (1 - p) / n) + 1e-3
+
+
+def test_evaluation_mixture_is_a_round_robin_full_pass():
+    from cast_jax.data import mixture
+
+    sources = [tf.data.Dataset.range(0, 3), tf.data.Dataset.range(10, 11), tf.data.Dataset.range(0),
+               tf.data.Dataset.range(20, 24)]
+    got = list(mixture.mix(sources, mixture.mixture_weights([1, 1, 1, 1]), seed=0, train=False).as_numpy_iterator())
+    assert got == [0, 10, 20, 1, 21, 2, 22, 23]  # each source in turn, empty and exhausted ones skipped
 
 
 def test_mixture_weights_balance_and_reject_nonsense():
