@@ -5,7 +5,7 @@
         its validation split: rows = the command given, columns = the band the sampled chunk falls in (the
         decomposition's bands). "own" gives each held-out frame the command it executed; "all" gives every
         frame every command (how counterfactual generation uses the policy).
-    python benchmarks/bench_atomic.py speed [--config=atomic:tiny] [--batch=64] [--ddim_steps=5]
+    python benchmarks/bench_atomic.py speed [--config=atomic:tiny] [--batch=64] [--ddim_steps=5] [--train_batch=N]
         Sampling latency of a batch for DDPM (all training steps) and DDIM, and training steps/s.
 """
 
@@ -124,9 +124,10 @@ def speed(args: argparse.Namespace) -> None:
         print(f"sample {name} {len(timesteps):>2} steps: {np.median(times) * 1e3:8.1f} ms per batch of {args.batch} "
               f"(median of {args.repeats})")
     tx = optimizer_lib.make_optimizer(config.optimizer, config.num_steps, params)
-    actions = jnp.asarray(rng.uniform(-1, 1, (config.batch_size, cfg.horizon, 2)), jnp.float32)
-    train_images = rng.integers(0, 256, (config.batch_size, cfg.context, *cfg.input_size, 3), np.uint8)
-    train_command = model_lib.encode_commands([ATOMIC_COMMANDS[i % 6] for i in range(config.batch_size)], cfg)
+    train_batch = args.train_batch or config.batch_size
+    actions = jnp.asarray(rng.uniform(-1, 1, (train_batch, cfg.horizon, 2)), jnp.float32)
+    train_images = rng.integers(0, 256, (train_batch, cfg.context, *cfg.input_size, 3), np.uint8)
+    train_command = model_lib.encode_commands([ATOMIC_COMMANDS[i % 6] for i in range(train_batch)], cfg)
 
     @jax.jit
     def step(p, opt_state, batch, r):  # the batch is an argument: closed-over arrays would be constant-folded
@@ -143,7 +144,8 @@ def speed(args: argparse.Namespace) -> None:
         params, opt_state, loss = step(params, opt_state, batch, jax.random.key(i))
     jax.block_until_ready(loss)
     rate = args.train_steps / (time.perf_counter() - t0)
-    print(f"train: {rate:.2f} steps/s at batch {config.batch_size} ({rate * config.batch_size:.0f} samples/s)")
+    print(f"train: {rate:.2f} steps/s at batch {train_batch} ({rate * train_batch:.0f} samples/s; model only, "
+          "the trainer's log has steps_per_s with the input pipeline)")
 
 
 def main() -> None:
@@ -161,6 +163,8 @@ def main() -> None:
     s.add_argument("--ddim_steps", type=int, default=5)
     s.add_argument("--repeats", type=int, default=5)
     s.add_argument("--train_steps", type=int, default=10)
+    s.add_argument("--train_batch", type=int, default=0, help="training batch (default: the config's; the "
+                   "default config's 256 needs more than 24 GiB on a CPU)")
     args = parser.parse_args()
     follow(args) if args.command == "follow" else speed(args)
 
