@@ -21,6 +21,10 @@ from cast_jax.train import state as state_lib
 from cast_jax.train.config_loading import ConfigError
 from cast_jax.train.step import make_eval_step, make_train_step
 
+# Dispatch is asynchronous: without a bound the host runs a whole log interval ahead of the device, holding
+# that many batches on device and leaving the input pipeline idle, then waits for all of them at the log.
+STEPS_IN_FLIGHT = 2
+
 
 def log(message: str) -> None:
     if jax.process_index() == 0:
@@ -181,6 +185,8 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
             step += 1
             progress.update(1)
             history.append(step_metrics)
+            if len(history) > STEPS_IN_FLIGHT:
+                jax.block_until_ready(history[-STEPS_IN_FLIGHT - 1])
             if step % config.log_interval == 0 or step == config.num_steps:
                 last_metrics = {**_mean_metrics(history), **throughput.measure(step)}
                 history = []

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -104,3 +105,23 @@ def test_relative_workdir_checkpoints(tmp_path, session_dirs, monkeypatch):
     manager = checkpoints.make_manager("runs/rel", config.checkpoint)
     assert manager.all_steps() == [1, 2]
     manager.close()
+
+
+def test_host_runs_at_most_steps_in_flight_ahead(tmp_path, session_dirs, monkeypatch):
+    """Each dispatched step waits for the step STEPS_IN_FLIGHT before it (not for a whole log interval)."""
+    waited: list[float] = []
+    real = jax.block_until_ready
+
+    def record(tree):
+        out = real(tree)
+        if isinstance(tree, dict) and "loss" in tree:
+            waited.append(float(tree["loss"]))
+        return out
+
+    monkeypatch.setattr(loop.jax, "block_until_ready", record)
+    workdir = tmp_path / "bounded"
+    loop.train(tiny_config(workdir, session_dirs["cache"], num_steps=8, log_interval=8, eval_interval=100,
+                           save_interval=100, **{"optimizer.warmup_steps": 0}))
+    assert len(waited) == 8 - loop.STEPS_IN_FLIGHT  # steps 1 .. 8 - STEPS_IN_FLIGHT, one wait each
+    assert np.isfinite(waited).all()
+    assert list(losses(workdir)) == [8]
