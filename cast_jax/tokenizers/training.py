@@ -34,6 +34,7 @@ def train_sentencepiece(corpus: Iterable[str], out_path: str | Path, vocab_size:
         byte_fallback=True,
         hard_vocab_limit=False,
         character_coverage=1.0,
+        minloglevel=2,  # errors only: the trainer otherwise prints its whole spec and progress
     )
     out_path.write_bytes(model.getvalue())
     return out_path
