@@ -56,6 +56,27 @@ def test_prompts_use_the_training_layout(policy, instruction):
     assert prompt["input_mask"].sum() == len(policy.task.text_tokenizer.encode(instruction)) + 2
 
 
+def test_greedy_decoding_sees_what_training_sees(policy):
+    """Train/serve consistency of the prompt layout: with its own greedy chunk teacher-forced into the training
+    layout, the training forward's argmax over the action tokens, at every suffix position, is the decoded token.
+    (The 30-step run emits one bin everywhere; a stronger MLP branch makes the outputs context-dependent.)"""
+    task, params = policy.task, policy.params
+    layers = params["llm"]["layers"]
+    layers = {**layers, "mlp": {**layers["mlp"], "linear": layers["mlp"]["linear"] * 8.0}}
+    params = {**params, "llm": {**params["llm"], "layers": layers}}
+    batch = next(iter(task.eval_stream(0, 1)))
+    decoded = np.asarray(task._generate(params, batch["image"], task.prompt_only(batch)))  # [B, H*D]
+    start = np.argmax(batch["loss_mask"], axis=1)
+    columns = start[:, None] + np.arange(decoded.shape[1])[None]
+    tokens = batch["tokens"].copy()
+    np.put_along_axis(tokens, columns, decoded, axis=1)
+    logits, _, _ = task._suffix_logits(params, {**batch, "tokens": tokens})
+    allowed = task.action_logits_mask()
+    forced = np.argmax(np.where(allowed, np.asarray(logits[:, :-1]), -np.inf), axis=-1)
+    assert len(np.unique(decoded)) > 3  # a constant output would make the comparison weak
+    np.testing.assert_array_equal(forced, decoded)
+
+
 @pytest.mark.parity
 def test_hf_export_greedy_decoding_matches_act(reference_run, policy, tmp_path):
     torch = pytest.importorskip("torch")
