@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import zlib
 from collections.abc import Iterator, Mapping
 from typing import Any
@@ -35,6 +36,9 @@ from cast_jax.data.config import DataSource, Normalization, PipelineConfig, to_d
 from cast_jax.data.schema import BRANCH_NAMES
 
 log = logging.getLogger(__name__)
+
+# TensorFlow's decode errors (JPEG, PNG, unknown format) carry no episode: they happen after the mix.
+_IMAGE_DECODE_ERROR = re.compile(r"jpeg|png|gif|bmp|webp|image file format|DecodeImage", re.IGNORECASE)
 
 
 def _seed(*parts: Any) -> int:
@@ -367,9 +371,39 @@ class DataPipeline:
                 if rlds.BAD_EPISODE_TAG in msg:
                     detail = msg[msg.index(rlds.BAD_EPISODE_TAG) + len(rlds.BAD_EPISODE_TAG) :].split("\n")[0]
                     raise rlds.BadEpisodeError(detail.strip(" ]").replace("\\'", "'")) from None
+                located = self._locate_undecodable_image(msg) if _IMAGE_DECODE_ERROR.search(msg) else None
+                if located:
+                    raise rlds.BadEpisodeError(located) from None
                 raise
             except tf.errors.DataLossError as e:
                 raise rlds.CorruptRecordError(self._locate_corruption(e)) from None
+
+    def _locate_undecodable_image(self, message: str) -> str | None:
+        """Re-reads the sources (encoded, in order) for the first observed image that does not decode; the
+        stream decodes after the mix and shuffle, where the episode is no longer known. None if none is found."""
+        reason = re.sub(r"\{\{.*?\}\}", "", message.split("\n")[0]).split(": ")[-1].strip()
+        seen = set()
+        for s in self._sources:
+            where = (s.spec.data_dir, s.spec.name, str(s.spec.split))
+            if where in seen:  # e.g. one source per atomic command over the same episodes
+                continue
+            seen.add(where)
+            ds = self._trajectories(s, full=True, counter=rlds.SkipCounter(self.dataset_names))
+            ds = ds.map(lambda _, traj: {k: traj[k] for k in ("episode_id", "image", "observed")})
+            desc = f"locating the undecodable image in {s.spec.display_name}"
+            total = s.builder.info.splits[str(s.spec.split).split("[")[0]].num_examples
+            for traj in tqdm(self._guarded(iter(ds)), desc=desc, total=total, unit="ep", leave=False):
+                for step, (image, observed) in enumerate(zip(traj["image"].numpy(), traj["observed"].numpy(),
+                                                             strict=True)):
+                    if not observed:
+                        continue
+                    try:
+                        tf.io.decode_image(image, channels=3, expand_animations=False)
+                    except tf.errors.InvalidArgumentError:
+                        episode = traj["episode_id"].numpy().decode()
+                        return (f"dataset {s.spec.display_name!r}, episode {episode!r}, field image: step {step} "
+                                f"does not decode ({reason})")
+        return None
 
     def _locate_corruption(self, error: tf.errors.DataLossError) -> str:
         for s in self._sources:

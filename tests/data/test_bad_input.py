@@ -136,6 +136,20 @@ def test_corrupted_record_names_the_file(branch_data, tmp_path):
         DataPipeline(pipeline_config([src], tmp_path))
 
 
+def test_undecodable_image_names_dataset_episode_and_step(tmp_path):
+    """A valid record whose JPEG bytes are broken: the decode runs after the mix, yet the error names the episode."""
+    good = [testing.tagged_episode("sim_office", f"ep{k}", k, 12, seed=k, instructions=["go"]) for k in range(3)]
+    broken = list(good[1].images)
+    broken[5] = broken[5][: len(broken[5]) // 3]  # truncated JPEG: the header still says JPEG
+    bad = schema.hindsight_episode("ep1", "sim_office", broken, good[1].positions, good[1].yaws, ["go"], 0.2)
+    schema.write_episodes(tmp_path / "rlds", "broken", {"train": [good[0], bad, good[2]]})
+    src = DataSource(name="broken", data_dir=str(tmp_path / "rlds"))
+    pipeline = DataPipeline(pipeline_config([src], tmp_path), train=False)
+    with pytest.raises(rlds.BadEpisodeError,
+                       match=r"dataset 'broken', episode 'ep1', field image: step 5 does not decode \(.*JPEG"):
+        list(pipeline)
+
+
 def test_schema_rejects_inconsistent_episodes():
     ep = testing.tagged_episode("sim_office", "e", 0, 10)
     with pytest.raises(ValueError, match=r"episode 'x', field position: shape \(9, 2\), expected \(10, 2\)"):
