@@ -54,11 +54,12 @@ class _Source:
         self.spec = spec
         self.builder = rlds.open_builder(spec)
         self.standardizer = rlds.get_standardizer(spec.standardize)
-        split_name = str(spec.split).split("[")[0]
+        split_name = str(spec.split).split("[")[0]  # "train[:80%]" -> "train"
         if split_name not in self.builder.info.splits:
             raise ValueError(
                 f"dataset {spec.display_name!r}: no split {split_name!r} (has {sorted(self.builder.info.splits)})"
             )
+        self.split_info = self.builder.info.splits[split_name]  # the whole named split (files, episode count)
         self.unnormalized_dims = tuple(sorted({*self.standardizer.unnormalized_dims, *config.unnormalized_dims}))
         if spec.atomic_command and self.standardizer.kind != "navigation":
             raise ValueError(f"dataset {spec.display_name!r}: atomic_command needs navigation targets (odometry), "
@@ -75,11 +76,10 @@ class _Source:
 
     def fingerprint(self) -> dict[str, Any]:
         info = self.builder.info
-        split = info.splits[str(self.spec.split).split("[")[0]]
         return {
             "name": info.name, "config": info.config_name, "version": str(info.version), "split": str(self.spec.split),
             "branches": sorted(self.spec.branches),
-            "files": [statistics.file_fingerprint(str(p)) for p in split.filepaths],
+            "files": [statistics.file_fingerprint(str(p)) for p in self.split_info.filepaths],
         }
 
     def transform_spec(self, config: PipelineConfig) -> dict[str, Any]:
@@ -269,7 +269,7 @@ class DataPipeline:
 
                 ds = self._trajectories(source, full=True, counter=counter)
                 ds = ds.map(per_episode, num_parallel_calls=cfg.num_threads, deterministic=True).prefetch(4)
-                total = source.builder.info.splits[str(source.spec.split).split("[")[0]].num_examples
+                total = source.split_info.num_examples
                 desc = f"statistics {source.spec.display_name}"
                 for targets, mask in tqdm(self._guarded(iter(ds)), desc=desc, total=total, unit="ep", leave=False):
                     yield k, targets.numpy(), mask.numpy()
@@ -321,7 +321,7 @@ class DataPipeline:
         consecutive episodes without a frame than two passes over the whole split hold: this host's share has
         no frame at all, and the mixture would otherwise wait for one forever."""
         split = str(source.spec.split)
-        limit = 2 * source.builder.info.splits[split.split("[")[0]].num_examples + 1
+        limit = 2 * source.split_info.num_examples + 1
         message = (f"{rlds.BAD_EPISODE_TAG} dataset {source.spec.display_name!r}: host {self.process_index} of "
                    f"{self.process_count} has no training frame in its share of split {split!r}; use fewer hosts, "
                    "more episodes, or drop this source")
@@ -391,7 +391,7 @@ class DataPipeline:
             ds = self._trajectories(s, full=True, counter=rlds.SkipCounter(self.dataset_names))
             ds = ds.map(lambda _, traj: {k: traj[k] for k in ("episode_id", "image", "observed")})
             desc = f"locating the undecodable image in {s.spec.display_name}"
-            total = s.builder.info.splits[str(s.spec.split).split("[")[0]].num_examples
+            total = s.split_info.num_examples
             for traj in tqdm(self._guarded(iter(ds)), desc=desc, total=total, unit="ep", leave=False):
                 for step, (image, observed) in enumerate(zip(traj["image"].numpy(), traj["observed"].numpy(),
                                                              strict=True)):
@@ -407,8 +407,7 @@ class DataPipeline:
 
     def _locate_corruption(self, error: tf.errors.DataLossError) -> str:
         for s in self._sources:
-            split = s.builder.info.splits[str(s.spec.split).split("[")[0]]
-            for path in split.filepaths:
+            for path in s.split_info.filepaths:
                 n = 0
                 try:
                     for _ in tf.data.TFRecordDataset(str(path)):

@@ -24,6 +24,15 @@ def tiny_config(num_heads: int = 4, num_kv_heads: int = 2, head_dim: int = 16, *
     )
 
 
+def context_dependent(params):
+    """The params with an 8x stronger MLP branch. With a tied embedding, a near-identity random (or briefly
+    trained) network predicts one token over and over; this gives varied, context-dependent outputs, so that
+    comparisons of decoded tokens are informative."""
+    layers = params["llm"]["layers"]
+    mlp = {**layers["mlp"], "linear": layers["mlp"]["linear"] * 8.0}
+    return {**params, "llm": {**params["llm"], "layers": {**layers, "mlp": mlp}}}
+
+
 HEAD_LAYOUTS = {
     "gqa": dict(num_heads=4, num_kv_heads=2, head_dim=16),
     "mqa": dict(num_heads=4, num_kv_heads=1, head_dim=8),

@@ -6,21 +6,13 @@ import pytest
 from cast_jax.models import decode
 from cast_jax.models import paligemma as pg
 from cast_jax.tokenizers import vocab
-from tests.models.conftest import HEAD_LAYOUTS, init, random_inputs, tiny_config
-
-
-def _scaled(params):
-    # With a tied embedding, a near-identity random network predicts its input token over and over; a
-    # stronger MLP branch gives varied, context-dependent outputs that make the comparisons informative.
-    layers = params["llm"]["layers"]
-    mlp = {**layers["mlp"], "linear": layers["mlp"]["linear"] * 8.0}
-    return {**params, "llm": {**params["llm"], "layers": {**layers, "mlp": mlp}}}
+from tests.models.conftest import HEAD_LAYOUTS, context_dependent, init, random_inputs, tiny_config
 
 
 def _setup(layout):
     config = tiny_config(**layout)
     image, tokens, input_mask, _ = random_inputs(3, 7, seed=1)
-    return pg.PaliGemma(config), _scaled(init(config)), image, tokens, input_mask, jnp.zeros_like(input_mask)
+    return pg.PaliGemma(config), context_dependent(init(config)), image, tokens, input_mask, jnp.zeros_like(input_mask)
 
 
 @pytest.fixture(scope="module")

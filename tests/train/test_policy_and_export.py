@@ -9,6 +9,7 @@ import pytest
 
 from cast_jax import policy as policy_lib
 from cast_jax.tasks import synthetic
+from tests.models.conftest import context_dependent
 
 INSTRUCTIONS = ["turn left", "go forward", "stop"]
 
@@ -59,11 +60,8 @@ def test_prompts_use_the_training_layout(policy, instruction):
 def test_greedy_decoding_sees_what_training_sees(policy):
     """Train/serve consistency of the prompt layout: with its own greedy chunk teacher-forced into the training
     layout, the training forward's argmax over the action tokens, at every suffix position, is the decoded token.
-    (The 30-step run emits one bin everywhere; a stronger MLP branch makes the outputs context-dependent.)"""
-    task, params = policy.task, policy.params
-    layers = params["llm"]["layers"]
-    layers = {**layers, "mlp": {**layers["mlp"], "linear": layers["mlp"]["linear"] * 8.0}}
-    params = {**params, "llm": {**params["llm"], "layers": layers}}
+    (The 30-step run emits one bin everywhere, hence `context_dependent`.)"""
+    task, params = policy.task, context_dependent(policy.params)
     batch = next(iter(task.eval_stream(0, 1)))
     decoded = np.asarray(task._generate(params, batch["image"], task.prompt_only(batch)))  # [B, H*D]
     start = np.argmax(batch["loss_mask"], axis=1)
