@@ -21,7 +21,8 @@ import numpy as np
 from tqdm import tqdm
 
 from cast_jax.data import schema
-from cast_jax.train.config_loading import ConfigError, config_from_args, split_config_args
+from cast_jax.errors import ConfigError
+from cast_jax.train.config_loading import config_from_args, split_config_args
 
 DATASET = "sim_cast"
 WINDOW = 24  # frames per hindsight-labeled window

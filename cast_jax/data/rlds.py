@@ -32,20 +32,21 @@ import tensorflow_datasets as tfds
 
 from cast_jax.data.config import DataSource
 from cast_jax.data.schema import BRANCH_NAMES, Branch
+from cast_jax.errors import InputError
 
 Trajectory = dict[str, tf.Tensor]
 StandardizeFn = Callable[[Mapping[str, Any], DataSource], Trajectory]
 
 
-class DatasetNotFoundError(FileNotFoundError):
+class DatasetNotFoundError(FileNotFoundError, InputError):
     """No RLDS dataset of that name (and config/version) under the data directory."""
 
 
-class BadEpisodeError(ValueError):
+class BadEpisodeError(InputError, ValueError):
     """An episode with invalid content (raised from the pipeline with dataset, episode and field)."""
 
 
-class CorruptRecordError(OSError):
+class CorruptRecordError(OSError, InputError):
     """A TFRecord file that cannot be read (names the dataset, file and record index)."""
 
 

@@ -12,6 +12,8 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
+from cast_jax.errors import InputError
+
 WAYPOINT_SPACING: Mapping[str, float] = {
     # GNM datasets (REFERENCE section 4).
     "recon": 0.25,
@@ -29,7 +31,7 @@ WAYPOINT_SPACING: Mapping[str, float] = {
 }
 
 
-class UnknownDatasetError(KeyError):
+class UnknownDatasetError(KeyError, InputError):
     """A dataset has no waypoint spacing: the caller must add one rather than have it guessed."""
 
     def __str__(self) -> str:  # KeyError quotes its message; keep it readable

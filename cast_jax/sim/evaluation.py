@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from cast_jax.errors import InputError
 from cast_jax.sim import report
 from cast_jax.sim.constants import ACTION_HORIZON, IMAGE_SIZE, ROBOT_RADIUS, WAYPOINT_SPACING
 from cast_jax.sim.controller import ControllerConfig, PDController, integrate_unicycle
@@ -22,7 +23,7 @@ from cast_jax.sim.tasks import CATEGORIES, Task, build_task, select_tasks
 STOP_STEPS = 4  # a robot that has not moved for this many control steps has stopped
 
 
-class PolicyOutputError(ValueError):
+class PolicyOutputError(InputError, ValueError):
     """A policy returned something that is not a finite (horizon, 2) action chunk."""
 
 

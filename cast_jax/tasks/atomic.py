@@ -40,10 +40,10 @@ from etils import epath
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
 from cast_jax.augment.decompose import chunk_band
 from cast_jax.data.config import DataSource, FrameConfig, Normalization, PipelineConfig, TrajectoryConfig
+from cast_jax.errors import ConfigError
 from cast_jax.models import atomic as model_lib
 from cast_jax.models import diffusion
 from cast_jax.tasks.base import Batch, Metrics, Params, SumCount
-from cast_jax.train.config_loading import ConfigError
 
 SIM_DATASET = "cast_atomic_sim"
 NORMALIZATION = Normalization.MINMAX

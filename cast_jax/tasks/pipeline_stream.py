@@ -20,8 +20,8 @@ from cast_jax.data.batches import TokenizerSpec
 from cast_jax.data.config import DataSource, FrameConfig, Normalization, PipelineConfig, TrajectoryConfig
 from cast_jax.data.pipeline import DataPipeline
 from cast_jax.data.schema import BRANCH_NAMES
+from cast_jax.errors import ConfigError
 from cast_jax.tasks.base import Batch
-from cast_jax.train.config_loading import ConfigError
 
 
 def pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size: int, image_size: int,

@@ -27,6 +27,7 @@ import optax
 from etils import epath
 
 from cast_jax.data.schema import BRANCH_NAMES
+from cast_jax.errors import ConfigError
 from cast_jax.models import decode
 from cast_jax.models.paligemma import PaliGemma, PaliGemmaConfig, get_config
 from cast_jax.models.paligemma import init_params as init_paligemma
@@ -34,7 +35,6 @@ from cast_jax.tasks import synthetic
 from cast_jax.tasks.base import Batch, DataStream, Metrics, Params, SumCount
 from cast_jax.tokenizers import BinActionTokenizer, TextTokenizer, VocabLayout, build_text_sequence
 from cast_jax.tokenizers.training import train_sentencepiece
-from cast_jax.train.config_loading import ConfigError
 
 DEMO_HINT = "To see the whole system work without weights or data, run `python -m cast_jax.demo`."
 

@@ -18,7 +18,8 @@ import os
 import sys
 from collections.abc import Sequence
 
-from cast_jax.train.config_loading import ConfigError, config_from_args, split_config_args
+from cast_jax.errors import ConfigError
+from cast_jax.train.config_loading import config_from_args, split_config_args
 
 
 def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, str, list[tuple[str, str]]]:

@@ -25,7 +25,7 @@ import orbax.checkpoint as ocp
 from etils import epath
 from jax.experimental import multihost_utils
 
-from cast_jax.train.config_loading import ConfigError
+from cast_jax.errors import ConfigError
 
 # Fields a resumed run may change: where and how often it logs and saves, how long it runs, its mesh.
 # Every other field must equal the stored one (it would change the model, the data or the optimizer).

@@ -17,11 +17,9 @@ from typing import Any
 
 import ml_collections
 
+from cast_jax.errors import ConfigError
+
 CONFIGS_DIR = Path(__file__).resolve().parents[2] / "configs"
-
-
-class ConfigError(ValueError):
-    """A config that cannot be built as asked; raised before any compute is spent."""
 
 
 def config_path(name: str) -> Path:

@@ -12,13 +12,13 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
+from cast_jax.errors import ConfigError
 from cast_jax.tasks.base import Batch, Task, build_task
 from cast_jax.train import checkpoints
 from cast_jax.train import mesh as mesh_lib
 from cast_jax.train import metrics as metrics_lib
 from cast_jax.train import optimizer as optimizer_lib
 from cast_jax.train import state as state_lib
-from cast_jax.train.config_loading import ConfigError
 from cast_jax.train.step import make_eval_step, make_train_step
 
 # Dispatch is asynchronous: without a bound the host runs a whole log interval ahead of the device, holding

@@ -16,7 +16,7 @@ import ml_collections
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from cast_jax.train.config_loading import ConfigError
+from cast_jax.errors import ConfigError
 
 AXES = ("data", "fsdp")
 BATCH_AXES = AXES  # the leading batch axis is split over both mesh axes

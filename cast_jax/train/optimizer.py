@@ -17,7 +17,7 @@ import jax
 import ml_collections
 import optax
 
-from cast_jax.train.config_loading import ConfigError
+from cast_jax.errors import ConfigError
 
 
 def path_str(path: tuple[Any, ...]) -> str:

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+from cast_jax.errors import InputError
+
 Shape = tuple[int, ...]
 
 # Listing every key of a 3B checkpoint helps nobody; show this many of each kind.
 _MAX_LISTED = 40
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError, ValueError):
     """A checkpoint, its config or its tokenizer does not fit what is being loaded (or is not readable)."""
 
 

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
 from cast_jax.augment.decompose import chunk_band, decompose, frame_labels
 from cast_jax.data.trajectory import atomic_frames, navigation_targets
-from cast_jax.train.config_loading import ConfigError
+from cast_jax.errors import ConfigError
 
 from .conftest import SPACING, behaviour_episodes, tiny_model_config
 from .test_decompose import trajectories, unicycle

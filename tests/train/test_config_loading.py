@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from cast_jax.train.config_loading import ConfigError, config_from_args, load_config, split_config_args
+from cast_jax.errors import ConfigError
+from cast_jax.train.config_loading import config_from_args, load_config, split_config_args
 
 
 def test_nav_is_the_papers_run():

@@ -6,7 +6,7 @@ import ml_collections
 import pytest
 from jax.sharding import PartitionSpec as P
 
-from cast_jax.train.config_loading import ConfigError
+from cast_jax.errors import ConfigError
 from cast_jax.train.mesh import bytes_per_device, mesh_shape, shard_spec
 
 

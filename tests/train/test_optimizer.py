@@ -8,10 +8,11 @@ import ml_collections
 import numpy as np
 import pytest
 
+from cast_jax.errors import ConfigError
 from cast_jax.train import mesh as mesh_lib
 from cast_jax.train import optimizer
 from cast_jax.train import state as state_lib
-from cast_jax.train.config_loading import ConfigError, load_config
+from cast_jax.train.config_loading import load_config
 from cast_jax.train.step import make_train_step
 
 

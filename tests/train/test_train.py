@@ -9,8 +9,9 @@ import jax
 import numpy as np
 import pytest
 
+from cast_jax.errors import ConfigError
 from cast_jax.train import checkpoints, loop, metrics
-from cast_jax.train.config_loading import ConfigError, config_from_args
+from cast_jax.train.config_loading import config_from_args
 
 from .conftest import REFERENCE_STEPS, losses, tiny_config
 
