@@ -18,12 +18,12 @@ import numpy as np
 from cast_jax.sim import report
 from cast_jax.sim.controller import ControllerConfig
 from cast_jax.sim.evaluation import run_evaluation
-from cast_jax.sim.policies import BUILTIN_POLICIES, Policy
+from cast_jax.sim.policies import BUILTIN_POLICIES, ActFn
 
 __all__ = ["main", "resolve_policy", "run_evaluation"]
 
 
-def resolve_policy(name_or_path: str) -> Policy:
+def resolve_policy(name_or_path: str) -> ActFn:
     """A built-in policy by name, or a checkpoint directory's policy as a callable."""
     if name_or_path in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[name_or_path]()

@@ -20,10 +20,10 @@ from cast_jax.sim.labeler import Counterfactual, OracleLabeler
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.render import Renderer
 from cast_jax.sim.scene import load_trajectory, read_scene
-from cast_jax.sim.tasks import TASKS, build_task
+from cast_jax.sim.tasks import TASKS, BenchmarkTask, build_benchmark_task
 
 __all__ = [
     "ACTION_HORIZON", "DATASET_NAMES", "FRAME_RATE", "TASKS", "WAYPOINT_SPACING", "WORLD_KINDS",
-    "Counterfactual", "OracleLabeler", "PolicyOutputError", "Renderer", "build_task", "generate",
-    "generate_world", "load_trajectory", "read_scene", "run_evaluation",
+    "BenchmarkTask", "Counterfactual", "OracleLabeler", "PolicyOutputError", "Renderer",
+    "build_benchmark_task", "generate", "generate_world", "load_trajectory", "read_scene", "run_evaluation",
 ]

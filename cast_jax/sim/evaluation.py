@@ -16,35 +16,16 @@ from cast_jax.sim.constants import ACTION_HORIZON, IMAGE_SIZE, ROBOT_RADIUS, WAY
 from cast_jax.sim.controller import ControllerConfig, PDController, integrate_unicycle
 from cast_jax.sim.detectors import Rollout
 from cast_jax.sim.files import prepare_output_dir
-from cast_jax.sim.policies import Episode, Policy
+from cast_jax.sim.policies import ActFn, TrialStart
 from cast_jax.sim.render import Renderer
-from cast_jax.sim.tasks import CATEGORIES, Task, build_task, select_tasks
+from cast_jax.sim.tasks import CATEGORIES, BenchmarkTask, build_benchmark_task, select_tasks
+from cast_jax.sim.trial import Trial
 
 STOP_STEPS = 4  # a robot that has not moved for this many control steps has stopped
 
 
 class PolicyOutputError(InputError, ValueError):
     """A policy returned something that is not a finite (horizon, 2) action chunk."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Trial:
-    """One rollout: poses (T, 3) at 4 Hz from the start, what it touched, and the verdict."""
-
-    poses: np.ndarray
-    collided_with: str | None
-    success: bool
-    stopped: bool
-
-    def summary(self) -> dict:
-        return {
-            "success": self.success,
-            "steps": len(self.poses) - 1,
-            "collided_with": self.collided_with,
-            "stopped": self.stopped,
-            "start": [round(float(v), 4) for v in self.poses[0]],
-            "end": [round(float(v), 4) for v in self.poses[-1]],
-        }
 
 
 def check_chunk(chunk: object, horizon: int, where: str) -> np.ndarray:
@@ -63,7 +44,7 @@ def check_chunk(chunk: object, horizon: int, where: str) -> np.ndarray:
     return array
 
 
-def start_poses(task: Task, trials: int, seed: int) -> list[np.ndarray]:
+def start_poses(task: BenchmarkTask, trials: int, seed: int) -> list[np.ndarray]:
     """Seeded start poses (3,) jittered around the world's canonical start, all clear of obstacles."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, task.world.seed, 11]))
     base, poses = np.array(task.world.start), []
@@ -75,14 +56,14 @@ def start_poses(task: Task, trials: int, seed: int) -> list[np.ndarray]:
 
 
 def run_trial(
-    policy: Policy, task: Task, start: np.ndarray, seed: int, renderer: Renderer,
+    policy: ActFn, task: BenchmarkTask, start: np.ndarray, seed: int, renderer: Renderer,
     controller: ControllerConfig | None = None, horizon: int = ACTION_HORIZON,
 ) -> Trial:
     """Roll `policy` out on `task` from `start` until it stops, touches something or times out."""
     world, controller = task.world, controller or ControllerConfig()
     pd = PDController(controller)
     if hasattr(policy, "reset"):
-        policy.reset(Episode(task, np.array(start), seed))
+        policy.reset(TrialStart(task, np.array(start), seed))
     pose, poses, collided, stopped = np.array(start, dtype=np.float64), [np.array(start)], None, False
     for step in range(task.max_steps):
         image = renderer.render(pose)
@@ -112,7 +93,7 @@ def run_trial(
 
 
 def run_evaluation(
-    policy: Policy, out_dir: str | Path | None, tasks: Sequence[str] | None = None,
+    policy: ActFn, out_dir: str | Path | None, tasks: Sequence[str] | None = None,
     trials: int = 5, seed: int = 0, image_size: int = IMAGE_SIZE,
     controller: ControllerConfig | None = None, policy_name: str = "policy",
     horizon: int = ACTION_HORIZON, progress: bool = True,
@@ -141,7 +122,7 @@ def run_evaluation(
     }
     bar = tqdm(total=len(names) * trials, desc=f"evaluating {policy_name}", disable=not progress)
     for name in names:
-        task = build_task(name, seed)
+        task = build_benchmark_task(name, seed)
         renderer = Renderer(task.world, image_size)
         runs = []
         for i, start in enumerate(start_poses(task, trials, seed)):

@@ -2,7 +2,7 @@
 
 A policy is any callable (image uint8 (H, W, 3), instruction) -> action chunk (horizon, 2) of
 per-step (dx, dy) deltas in the robot frame, divided by the waypoint spacing. Two optional hooks:
-`reset(episode)` before each trial, and, for privileged policies only, `observe_pose(pose)` before
+`reset(trial)` before each trial, and, for privileged policies only, `observe_pose(pose)` before
 each call. Learned policies must use neither; the oracle uses both.
 """
 
@@ -16,16 +16,16 @@ import numpy as np
 from cast_jax.sim import geometry
 from cast_jax.sim.constants import ACTION_HORIZON, WAYPOINT_SPACING
 from cast_jax.sim.planner import Planner, path_ahead
-from cast_jax.sim.tasks import Task
+from cast_jax.sim.tasks import BenchmarkTask
 
-Policy = Callable[[np.ndarray, str], np.ndarray]
+ActFn = Callable[[np.ndarray, str], np.ndarray]  # (image, instruction) -> action chunk
 
 
 @dataclasses.dataclass(frozen=True)
-class Episode:
+class TrialStart:
     """What `reset` is told at the start of a trial."""
 
-    task: Task
+    task: BenchmarkTask
     start: np.ndarray  # (3,) pose x, y, yaw
     seed: int
 
@@ -44,15 +44,15 @@ class OraclePolicy:
         self._planners: dict[tuple[str, int], Planner] = {}
         self._pose = np.zeros(3)
 
-    def _planner(self, task: Task) -> Planner:
+    def _planner(self, task: BenchmarkTask) -> Planner:
         key = (task.world.kind, task.world.seed)
         if key not in self._planners:
             self._planners = {key: Planner(task.world)}  # one world at a time is enough
         return self._planners[key]
 
-    def reset(self, episode: Episode) -> None:
-        self._task = episode.task
-        self._plan(np.asarray(episode.start, dtype=np.float64))
+    def reset(self, trial: TrialStart) -> None:
+        self._task = trial.task
+        self._plan(np.asarray(trial.start, dtype=np.float64))
 
     def _plan(self, pose: np.ndarray) -> None:
         self._path = self._planner(self._task).plan_route(pose, self._task.oracle_goals(pose))
@@ -89,8 +89,8 @@ class RandomPolicy:
         self.horizon = horizon
         self._rng = np.random.default_rng(0)
 
-    def reset(self, episode: Episode) -> None:
-        self._rng = np.random.default_rng(episode.seed)
+    def reset(self, trial: TrialStart) -> None:
+        self._rng = np.random.default_rng(trial.seed)
 
     def __call__(self, image: np.ndarray, instruction: str) -> np.ndarray:
         speed = self._rng.uniform(0.0, 1.0)
@@ -99,7 +99,7 @@ class RandomPolicy:
         return speed * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
 
 
-BUILTIN_POLICIES: dict[str, Callable[[], Policy]] = {
+BUILTIN_POLICIES: dict[str, Callable[[], ActFn]] = {
     "oracle": OraclePolicy,
     "forward": ForwardPolicy,
     "random": RandomPolicy,

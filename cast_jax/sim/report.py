@@ -4,15 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cast_jax.sim.tasks import BenchmarkTask
+from cast_jax.sim.trial import Trial
 from cast_jax.sim.world import COLOURS, MATERIALS, World
-
-if TYPE_CHECKING:
-    from cast_jax.sim.evaluation import Trial
-    from cast_jax.sim.tasks import Task
 
 
 def markdown_table(results: dict) -> str:
@@ -81,7 +78,7 @@ def draw_world(ax, world: World, highlight: Sequence[str] = ()) -> None:
     ax.set_facecolor((0.82, 0.82, 0.8))
 
 
-def draw_task_map(task: Task, trials: Sequence[Trial], path: Path) -> None:
+def draw_task_map(task: BenchmarkTask, trials: Sequence[Trial], path: Path) -> None:
     """A PNG of the task's world with every trial's path: green succeeded, red failed."""
     import matplotlib
 

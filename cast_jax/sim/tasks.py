@@ -45,7 +45,7 @@ class Rule:
 
 
 @dataclasses.dataclass(frozen=True)
-class Task:
+class BenchmarkTask:
     """One task in one world: what to say, how success is judged, how long a trial may take."""
 
     name: str
@@ -75,7 +75,9 @@ class Task:
 
 
 @dataclasses.dataclass(frozen=True)
-class TaskTemplate:
+class BenchmarkTaskTemplate:
+    """A task before its world exists: `build` picks the referent, instruction and rule."""
+
     name: str
     kind: str
     category: str
@@ -160,8 +162,8 @@ _TEMPLATES: tuple[tuple[str, str, str, Callable], ...] = (
     ("park", "continuous", "hedge", _along("hedge", "along")),
 )
 
-TASKS: dict[str, TaskTemplate] = {
-    f"{kind}/{short}": TaskTemplate(f"{kind}/{short}", kind, category, build)
+TASKS: dict[str, BenchmarkTaskTemplate] = {
+    f"{kind}/{short}": BenchmarkTaskTemplate(f"{kind}/{short}", kind, category, build)
     for kind, category, short, build in _TEMPLATES
 }
 
@@ -199,7 +201,7 @@ def task_seed(seed: int, name: str) -> int:
     return int(state[0])
 
 
-def build_task(name: str, seed: int = 0) -> Task:
+def build_benchmark_task(name: str, seed: int = 0) -> BenchmarkTask:
     """Instantiate a task: its world for `seed`, instruction, success rule and step budget."""
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
@@ -208,7 +210,7 @@ def build_task(name: str, seed: int = 0) -> Task:
     world = generate_world(template.kind, world_seed)
     rng = np.random.default_rng(world_seed)
     instruction, rule = template.build(world, rng)
-    task = Task(name, template.category, instruction, world, rule, max_steps=0)
+    task = BenchmarkTask(name, template.category, instruction, world, rule, max_steps=0)
     route = Planner(world).plan_route(np.array(world.start), task.oracle_goals(np.array(world.start)))
     length = float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
     return dataclasses.replace(task, max_steps=int(1.5 * length / WAYPOINT_SPACING) + 24)

@@ -6,7 +6,7 @@ import pytest
 from cast_jax import evaluate
 from cast_jax.sim.evaluation import STOP_STEPS, PolicyOutputError, run_evaluation
 from cast_jax.sim.policies import ForwardPolicy, OraclePolicy, RandomPolicy
-from cast_jax.sim.tasks import CATEGORIES, TASKS, build_task, select_tasks
+from cast_jax.sim.tasks import CATEGORIES, TASKS, build_benchmark_task, select_tasks
 
 FAST = ["office/chair", "kitchen/left_of_pillar", "park/hedge"]
 
@@ -21,11 +21,11 @@ def test_suite_shape():
 
 
 def test_tasks_are_seeded_and_refer_to_their_world():
-    a, b = build_task("office/chair", 0), build_task("office/chair", 0)
+    a, b = build_benchmark_task("office/chair", 0), build_benchmark_task("office/chair", 0)
     assert a == b
     target = a.world.object(a.rule.target)
     assert a.instruction == f"move to the {target.colour} chair"
-    assert build_task("office/chair", 1).world != a.world
+    assert build_benchmark_task("office/chair", 1).world != a.world
 
 
 def test_oracle_succeeds_and_baselines_do_not(tmp_path):
