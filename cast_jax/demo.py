@@ -11,7 +11,6 @@ trained policy. Rerunning reuses the dataset and the trained run.
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -22,6 +21,7 @@ from tqdm import tqdm
 
 from cast_jax.data import schema
 from cast_jax.errors import ConfigError
+from cast_jax.sim.dataset import GeneratedTrajectory, build_once
 from cast_jax.train.config_loading import config_from_args, split_config_args
 
 DATASET = "sim_cast"
@@ -30,24 +30,19 @@ STRIDE = 8  # window starts (and decision points) every STRIDE frames
 VAL_EVERY = 10  # every 10th trajectory is held out
 
 
-def _trajectory_episodes(traj_dir: Path) -> tuple[list[schema.Episode], list[str]]:
+def _trajectory_episodes(trajectory: GeneratedTrajectory) -> tuple[list[schema.Episode], list[str]]:
     """Hindsight windows and their counterfactual branches for one generated trajectory."""
-    from cast_jax.sim import OracleLabeler, load_trajectory
+    from cast_jax.sim import OracleLabeler
     from cast_jax.sim.constants import ACTION_HORIZON, WAYPOINT_SPACING
     from cast_jax.sim.labeler import primitive_path
 
-    scene, positions, yaws = load_trajectory(traj_dir)
-    positions, yaws = np.asarray(positions, np.float64), np.asarray(yaws, np.float64).reshape(-1)
-    images = [(traj_dir / f"{i}.jpg").read_bytes() for i in range(len(yaws))]
-    labeler = OracleLabeler(scene, positions, yaws)
+    positions, yaws = trajectory.positions, trajectory.yaws
+    labeler = OracleLabeler(trajectory.scene, positions, yaws)
     episodes, texts = [], []
     for start in range(0, len(yaws) - WINDOW, STRIDE):
         end = start + WINDOW
         labels = labeler.hindsight(start, end)
-        window = schema.hindsight_episode(
-            f"{traj_dir.parent.name}/{traj_dir.name}/{start}", traj_dir.parent.name, images[start:end + 1],
-            positions[start:end + 1], yaws[start:end + 1], labels, WAYPOINT_SPACING, file_path=str(traj_dir),
-            source_episode_id=f"{traj_dir.parent.name}/{traj_dir.name}", source_start=start)
+        window = trajectory.episode(f"{trajectory.id}/{start}", labels, window=(start, end))
         if labels:
             episodes.append(window)
             texts += labels
@@ -67,21 +62,21 @@ def build_dataset(root: Path, num_trajectories: int, seed: int, image_size: int)
     from cast_jax.sim import generate
 
     data_dir, corpus = root / "tfds", root / "instructions.txt"
-    if (root / "READY").exists():
-        return data_dir, corpus
-    shutil.rmtree(root, ignore_errors=True)  # a build interrupted half-way starts over
-    dirs = generate(root / "raw", num_trajectories, seed, image_size=image_size)
-    splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
-    texts: list[str] = []
-    for i, traj_dir in enumerate(tqdm(dirs, desc="labeling trajectories")):
-        episodes, labels = _trajectory_episodes(traj_dir)
-        splits["val" if i % VAL_EVERY == 0 else "train"] += episodes
-        texts += labels
-    schema.write_episodes(data_dir, DATASET, splits, description="cast_jax demo: oracle-labeled synthetic worlds")
-    corpus.write_text("\n".join(texts) + "\n")
-    counts = {k: len(v) for k, v in splits.items()}
-    print(f"demo dataset: {counts} episodes, {len(set(texts))} distinct instructions -> {data_dir}", flush=True)
-    (root / "READY").write_text("ok\n")
+
+    def build() -> None:
+        dirs = generate(root / "raw", num_trajectories, seed, image_size=image_size)
+        splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
+        texts: list[str] = []
+        for i, traj_dir in enumerate(tqdm(dirs, desc="labeling trajectories")):
+            episodes, labels = _trajectory_episodes(GeneratedTrajectory.from_dir(traj_dir))
+            splits["val" if i % VAL_EVERY == 0 else "train"] += episodes
+            texts += labels
+        schema.write_episodes(data_dir, DATASET, splits, description="cast_jax demo: oracle-labeled synthetic worlds")
+        corpus.write_text("\n".join(texts) + "\n")
+        counts = {k: len(v) for k, v in splits.items()}
+        print(f"demo dataset: {counts} episodes, {len(set(texts))} distinct instructions -> {data_dir}", flush=True)
+
+    build_once(root, build)
     return data_dir, corpus
 
 
