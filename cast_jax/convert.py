@@ -15,6 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from cast_jax import cli
 from cast_jax.tokenizers.action import BinActionTokenizer
 from cast_jax.weights import big_vision, hf
 from cast_jax.weights.checkpoint import BIG_VISION, HF, Checkpoint, open_checkpoint
@@ -80,14 +81,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
-        dst = convert(args)
-    except CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    dst = convert(args)
     print(f"wrote {dst}", file=sys.stderr)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from cast_jax import cli
 from cast_jax.data import schema
-from cast_jax.errors import ConfigError
 from cast_jax.sim.dataset import GeneratedTrajectory, build_once
 from cast_jax.train.config_loading import config_from_args, split_config_args
 
@@ -88,16 +88,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if key == "--workdir":
             workdir = value
         elif key == "--trials":
+            if not value.isdecimal() or int(value) < 1:
+                raise cli.UsageError(f"--trials={value}: expected a positive number of trials per task")
             trials = int(value)
         else:
-            print(f"error: unknown argument {arg!r} (expected --workdir=, --trials=, --config.FIELD=)", file=sys.stderr)
-            return 2
+            raise cli.UsageError(f"unknown argument {arg!r} (expected --workdir=, --trials=, --config.FIELD=)")
     started = time.perf_counter()
-    try:
-        config = config_from_args(spec or "nav:demo", [("workdir", workdir), *overrides])
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    config = config_from_args(spec or "nav:demo", [("workdir", workdir), *overrides])
     from cast_jax.train import loop
 
     root = Path(config.cache_dir).expanduser() / "demo" / DATASET
@@ -127,4 +124,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

@@ -11,16 +11,23 @@ prints the success table.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from cast_jax import cli
+from cast_jax.errors import InputError
 from cast_jax.sim import report
 from cast_jax.sim.controller import ControllerConfig
 from cast_jax.sim.evaluation import run_evaluation
 from cast_jax.sim.policies import BUILTIN_POLICIES, ActFn
 
-__all__ = ["main", "resolve_policy", "run_evaluation"]
+__all__ = ["UnknownPolicyError", "main", "resolve_policy", "run_evaluation"]
+
+
+class UnknownPolicyError(InputError, ValueError):
+    """--policy is neither a built-in policy's name nor a checkpoint folder."""
 
 
 def resolve_policy(name_or_path: str) -> ActFn:
@@ -29,9 +36,9 @@ def resolve_policy(name_or_path: str) -> ActFn:
         return BUILTIN_POLICIES[name_or_path]()
     path = Path(name_or_path)
     if not path.is_dir():
-        raise ValueError(
-            f"unknown policy {name_or_path!r}: not a built-in ({', '.join(BUILTIN_POLICIES)}) "
-            "and not a checkpoint directory"
+        found = "a file, not a checkpoint folder" if path.exists() else "no such checkpoint folder"
+        raise UnknownPolicyError(
+            f"unknown policy {name_or_path!r}: not a built-in policy ({', '.join(BUILTIN_POLICIES)}) and {found}"
         )
     from cast_jax import policy as policy_module  # deferred: loading a run imports the model stack
 
@@ -69,4 +76,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli.run(main))

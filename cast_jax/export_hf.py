@@ -15,18 +15,37 @@ import json
 import sys
 from pathlib import Path
 
+from cast_jax import cli
+from cast_jax.errors import InputError
 from cast_jax.policy import load_checkpoint
 from cast_jax.tasks.vla import VLATask
+from cast_jax.train.checkpoints import checkpoint_dir
+
+
+class ExportError(InputError, ValueError):
+    """A workdir that cannot be exported (no checkpoint, not a VLA run) or a --push_to_hub that cannot run."""
+
+
+def check_has_checkpoint(workdir: str) -> None:
+    """Raises ExportError, saying how to make one, if `workdir` was never trained into (no saved step at all).
+
+    A run whose saved steps are all incomplete gets past this; loading it then says so.
+    """
+    folder = checkpoint_dir(workdir)
+    if not folder.is_dir() or not any(folder.iterdir()):
+        raise ExportError(f"no checkpoint in {workdir}; train with `python -m cast_jax.train --config=NAME[:VARIANT] "
+                          f"--config.workdir={workdir}` first, or pass the workdir of a trained run")
 
 
 def export(workdir: str, out: str, step: int | None = None, dtype: str | None = None) -> Path:
     """Writes the HF directory for `step` (default: latest) of the run in `workdir`; returns its path."""
     from cast_jax.weights import save_hf
 
+    check_has_checkpoint(workdir)
     checkpoint = load_checkpoint(workdir, step)
     task = checkpoint.task
     if not isinstance(task, VLATask):
-        raise ValueError(f"{workdir}: only PaliGemma VLA runs export to Hugging Face, not {checkpoint.config.task}")
+        raise ExportError(f"{workdir}: only PaliGemma VLA runs export to Hugging Face, not {checkpoint.config.task}")
     dst = save_hf(checkpoint.params, task.model_config, out, dtype=dtype, tokenizer=task.text_tokenizer.model_path,
                   action_tokenizer=task.action_tokenizer, progress=True)
     (dst / "dataset_statistics.json").write_text(json.dumps(
@@ -42,9 +61,9 @@ def push_to_hub(directory: Path, repo: str) -> None:
     try:
         import huggingface_hub
     except ImportError as e:
-        raise SystemExit("--push_to_hub needs the huggingface_hub package (`pip install huggingface_hub`)") from e
+        raise ExportError("--push_to_hub needs the huggingface_hub package (`pip install huggingface_hub`)") from e
     if huggingface_hub.get_token() is None:
-        raise SystemExit("--push_to_hub needs Hugging Face credentials: run `huggingface-cli login` first")
+        raise ExportError("--push_to_hub needs Hugging Face credentials: run `huggingface-cli login` first")
     huggingface_hub.create_repo(repo, exist_ok=True)
     huggingface_hub.upload_folder(folder_path=str(directory), repo_id=repo)
 
@@ -66,4 +85,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import argparse
 import pickle
+import sys
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from cast_jax import cli
+from cast_jax.errors import InputError
 from cast_jax.sim.constants import (
     CAMERA_FOV,
     CAMERA_HEIGHT,
@@ -34,6 +37,29 @@ from cast_jax.sim.render import Renderer
 from cast_jax.sim.scene import Scene, sightings, write_scene
 
 JPEG_QUALITY = 90
+MIN_IMAGE_SIZE = 8  # the renderer's smallest image
+MIN_FRAMES = 2  # a trajectory needs a start and one step
+
+
+class GenerateArgumentError(InputError, ValueError):
+    """A number given to `generate` that cannot make a dataset (counts, sizes, frame bounds, seed)."""
+
+
+def check_arguments(num_trajectories: int, seed: int, image_size: int, min_frames: int, max_frames: int) -> None:
+    """Raises GenerateArgumentError naming every bad number and what it must be, before anything is written."""
+    problems: list[str] = []
+    if num_trajectories < 1:
+        problems.append(f"num_trajectories must be >= 1, got {num_trajectories}")
+    if seed < 0:
+        problems.append(f"seed must be >= 0, got {seed}")
+    if image_size < MIN_IMAGE_SIZE:
+        problems.append(f"image_size must be >= {MIN_IMAGE_SIZE} pixels, got {image_size}")
+    if min_frames < MIN_FRAMES:
+        problems.append(f"min_frames must be >= {MIN_FRAMES}, got {min_frames}")
+    if max_frames < min_frames:
+        problems.append(f"max_frames must be >= min_frames ({min_frames}), got {max_frames}")
+    if problems:
+        raise GenerateArgumentError("; ".join(problems))
 
 
 def trajectory_seed(seed: int, index: int) -> int:
@@ -75,8 +101,7 @@ def generate(
         image_size: square image side in pixels.
         min_frames, max_frames: bounds of each trajectory's length in frames (4 Hz).
     """
-    if num_trajectories < 1:
-        raise ValueError(f"num_trajectories must be >= 1, got {num_trajectories}")
+    check_arguments(num_trajectories, seed, image_size, min_frames, max_frames)
     if world is not None:
         check_world_kind(world)
     config = ExplorerConfig(min_frames=min_frames, max_frames=max_frames)
@@ -107,4 +132,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli.run(main))

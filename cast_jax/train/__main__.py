@@ -6,6 +6,7 @@ Options:
   --coordinator_address=H:P --num_processes=N --process_id=I
                             multi-process run on machines that JAX cannot detect by itself
   --distributed             call jax.distributed.initialize() with auto-detection (TPU pods, SLURM)
+  --debug                   show the traceback of a bad-input error too (or set CAST_JAX_DEBUG=1)
 
 On a TPU pod, run the same command on every worker (launch/tpu.sh does); each host reads its own shard.
 Rerunning the same command with the same workdir resumes from the latest complete checkpoint.
@@ -18,6 +19,7 @@ import os
 import sys
 from collections.abc import Sequence
 
+from cast_jax import cli
 from cast_jax.errors import ConfigError
 from cast_jax.train.config_loading import config_from_args, split_config_args
 
@@ -60,22 +62,18 @@ def initialize_distributed(args: argparse.Namespace) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args, spec, overrides = parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        config = config_from_args(spec, overrides)
-        if args.dry_run:
-            from cast_jax.train import plan
+    config = config_from_args(spec, overrides)
+    if args.dry_run:
+        from cast_jax.train import plan
 
-            print(plan.describe(config, args.devices or None))
-            return 0
-        initialize_distributed(args)
-        from cast_jax.train import loop
+        print(plan.describe(config, args.devices or None))
+        return 0
+    initialize_distributed(args)
+    from cast_jax.train import loop
 
-        summary = loop.train(config)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    summary = loop.train(config)
     return 0 if summary["step"] >= config.num_steps or summary["preempted"] else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main))

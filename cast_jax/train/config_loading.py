@@ -3,7 +3,8 @@
 NAME is a file in the repository's configs/ folder (``nav`` -> configs/nav.py) or a path to any Python
 file; that file's ``get_config(variant)`` builds the config (``get_config()`` without a variant). An
 override must name an existing field and is parsed as a Python literal, falling back to a plain string,
-then checked against the field's type by ml_collections (an int field takes "3", not "three").
+then checked against the field's type by ml_collections (an int field takes "3", not "three"). A leading
+``~`` in any string field is expanded to the home folder, so a path works the same wherever it is used.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import inspect
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -43,7 +45,10 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     takes_variant = bool(inspect.signature(module.get_config).parameters)
     if variant and not takes_variant:
         raise ConfigError(f"{path}: get_config() takes no variant, but {spec!r} asks for {variant!r}")
-    config = module.get_config(variant or None) if takes_variant else module.get_config()
+    try:
+        config = module.get_config(variant or None) if takes_variant else module.get_config()
+    except ValueError as e:  # how a config file refuses what it was asked for (configs/*.py: an unknown variant)
+        raise ConfigError(str(e)) from e
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"{path}: get_config must return an ml_collections.ConfigDict, got {type(config)}")
     return config
@@ -86,11 +91,25 @@ def apply_override(config: ml_collections.ConfigDict, dotted: str, text: str) ->
         ) from e
 
 
+def expand_home(config: ml_collections.ConfigDict) -> None:
+    """Expands a leading ``~`` (``~`` or ``~/...``) in every string field, in place, sections included.
+
+    Not every consumer of a path expands it (orbax, tf.io.gfile, open() do not), so it is done once here.
+    Assigning through a FieldReference sets the reference, so every field sharing it gets the same path.
+    """
+    for key, value in config.items():  # resolved values: a FieldReference's ConfigDict or string
+        if isinstance(value, ml_collections.ConfigDict):
+            expand_home(value)
+        elif isinstance(value, str) and (value == "~" or value.startswith("~/")):
+            config[key] = os.path.expanduser(value)
+
+
 def config_from_args(spec: str, overrides: Sequence[tuple[str, str]]) -> ml_collections.ConfigDict:
-    """`load_config(spec)` with ``(dotted key, text)`` overrides applied in order; the result is locked."""
+    """`load_config(spec)` with ``(dotted key, text)`` overrides applied in order and ``~`` expanded; locked."""
     config = load_config(spec)
     for dotted, text in overrides:
         apply_override(config, dotted, text)
+    expand_home(config)
     config.lock()
     return config
 

@@ -66,3 +66,23 @@ def test_split_config_args():
     spec, overrides, rest = split_config_args(["--config=nav:tiny", "--config.seed=3", "--config.workdir", "/w",
                                                "--dry_run"])
     assert spec == "nav:tiny" and overrides == [("seed", "3"), ("workdir", "/w")] and rest == ["--dry_run"]
+
+
+def test_a_leading_tilde_is_expanded_in_every_string_field(monkeypatch, tmp_path):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    c = config_from_args("nav:demo", [("tokenizer.train_corpus", "~/x.txt"), ("workdir", "~")])
+    assert c.tokenizer.train_corpus == str(tmp_path / "x.txt") and c.workdir == str(tmp_path)
+    assert c.cache_dir == str(tmp_path / ".cache/cast_jax")
+    assert c.data.data_dir == str(tmp_path / ".cache/cast_jax/demo/sim_cast/tfds")
+
+    path = tmp_path / "refs.py"
+    path.write_text("import ml_collections\n\ndef get_config():\n"
+                    "    c = ml_collections.ConfigDict({'a': '~/a', 'keep': 'x~/y', 'other': '~user/z'})\n"
+                    "    c.inner = ml_collections.ConfigDict({'b': c.get_ref('a')})\n"
+                    "    return c\n")
+    c = config_from_args(str(path), [])
+    assert c.a == c.inner.b == str(tmp_path / "a")
+    with c.unlocked():
+        c.a = "/elsewhere"
+    assert c.inner.b == "/elsewhere"  # still one reference
+    assert (c.keep, c.other) == ("x~/y", "~user/z")  # only ``~`` and ``~/...``: not inside, not another user's

@@ -8,7 +8,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from cast_jax import convert
+from cast_jax import cli, convert
 from cast_jax.tokenizers.action import BinActionTokenizer
 from cast_jax.weights import open_checkpoint, save_hf, save_npz
 from cast_jax.weights.tree import flatten
@@ -16,7 +16,7 @@ from tests.weights.helpers import hf_logits, load_hf, our_logits, padded_batch, 
 
 
 def _run(*args: str) -> int:
-    return convert.main([*args])
+    return cli.run(convert.main, args)  # as `python -m cast_jax.convert` runs it: bad input is exit code 2
 
 
 def test_npz_to_hf_to_npz_with_action_tokens(npz_checkpoint, spm_model_path, tmp_path, capsys):
