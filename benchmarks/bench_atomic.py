@@ -21,10 +21,10 @@ import ml_collections
 import numpy as np
 
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
-from cast_jax.atomic_policy import AtomicPolicy
 from cast_jax.augment.decompose import chunk_band
 from cast_jax.models import atomic as model_lib
 from cast_jax.models import diffusion
+from cast_jax.policies import AtomicPolicy, open_run
 from cast_jax.tasks.atomic import AtomicTask
 
 COLUMNS = [*ATOMIC_COMMANDS, "none"]
@@ -46,18 +46,18 @@ def confusion(policy: AtomicPolicy, images: np.ndarray, masks: np.ndarray, comma
 def held_out(task: AtomicTask, per_command: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Up to `per_command` held-out samples of each command from the validation split's ordered pass:
     (images uint8 [N, C, h, w, 3], image_mask [N, C], command indices [N])."""
-    from cast_jax.tasks.atomic import model_batch
+    from cast_jax.tasks.atomic import AtomicBatch
 
     pipeline = task.pipeline(task.config.data.eval_split, 60, seed=0, train=False)
     images, masks, commands = [], [], []
     counts = np.zeros(len(ATOMIC_COMMANDS), int)
     for raw in pipeline:
-        batch = model_batch(raw, task.model_config)
-        for i, c in enumerate(batch["command_index"]):
+        batch = AtomicBatch.from_pipeline(raw, task.model_config)
+        for i, c in enumerate(batch.command_index):
             if counts[c] < per_command:
                 counts[c] += 1
-                images.append(batch["image"][i])
-                masks.append(batch["image_mask"][i])
+                images.append(batch.image[i])
+                masks.append(batch.image_mask[i])
                 commands.append(c)
         if (counts >= per_command).all():
             break
@@ -73,18 +73,12 @@ def print_matrix(title: str, counts: np.ndarray) -> None:
 
 
 def follow(args: argparse.Namespace) -> None:
-    import orbax.checkpoint as ocp
-
-    from cast_jax.train import checkpoints
-
-    manager = ocp.CheckpointManager(checkpoints.checkpoint_dir(args.workdir))
-    meta = checkpoints.restore_meta(manager, manager.latest_step())
-    manager.close()
-    task = AtomicTask(ml_collections.ConfigDict(meta["config"]), meta["task"])
+    run = open_run(args.workdir)
+    task = AtomicTask(ml_collections.ConfigDict(run.config), run.metadata)
     images, masks, commands = held_out(task, args.per_command)
     policy = AtomicPolicy.load(args.workdir, method=args.method, ddim_steps=args.ddim_steps)
     counts = confusion(policy, images, masks, [ATOMIC_COMMANDS[c] for c in commands], seed=1, batch=args.batch)
-    print(f"run {args.workdir} step {meta['step']} (use_command={task.model_config.use_command}), sampler "
+    print(f"run {args.workdir} step {run.step} (use_command={task.model_config.use_command}), sampler "
           f"{args.method}; held-out samples per command: {np.bincount(commands, minlength=6).tolist()}")
     print_matrix("own: each held-out frame with the command it executed", counts)
     rng = np.random.default_rng(0)

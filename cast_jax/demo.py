@@ -107,11 +107,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     loop.train(config)
     print(f"[demo] trained after {time.perf_counter() - started:.0f} s; closed-loop evaluation", flush=True)
 
-    from cast_jax import policy as policy_lib
+    from cast_jax import policies
     from cast_jax.sim import run_evaluation
     from cast_jax.sim.report import text_table
 
-    policy = policy_lib.load(workdir)
+    policy = policies.load(workdir)
     out = Path(workdir) / "eval"
     n = 0
     while (out / f"run{n}").exists():

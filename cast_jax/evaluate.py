@@ -4,7 +4,7 @@
         [--seed=S]
 
 NAME is a built-in policy (oracle, forward, random); a directory is a trained checkpoint, loaded
-with `cast_jax.policy.load`. Writes DIR/results.json, DIR/results.md and DIR/maps/<task>.png and
+with `cast_jax.policies.load`. Writes DIR/results.json, DIR/results.md and DIR/maps/<task>.png and
 prints the success table.
 """
 
@@ -40,9 +40,9 @@ def resolve_policy(name_or_path: str) -> ActFn:
         raise UnknownPolicyError(
             f"unknown policy {name_or_path!r}: not a built-in policy ({', '.join(BUILTIN_POLICIES)}) and {found}"
         )
-    from cast_jax import policy as policy_module  # deferred: loading a run imports the model stack
+    from cast_jax import policies  # deferred: loading a run imports the model stack
 
-    loaded = policy_module.load(path)
+    loaded = policies.load(path)
 
     def act(image: np.ndarray, instruction: str) -> np.ndarray:
         return loaded.act(image, instruction)

@@ -17,9 +17,8 @@ from pathlib import Path
 
 from cast_jax import cli
 from cast_jax.errors import InputError
-from cast_jax.policy import load_checkpoint
-from cast_jax.tasks.vla import VLATask
-from cast_jax.train.checkpoints import checkpoint_dir
+from cast_jax.policies import vla as vla_policy
+from cast_jax.policies.checkpoint import checkpoint_dir, open_run
 
 
 class ExportError(InputError, ValueError):
@@ -39,21 +38,29 @@ def check_has_checkpoint(workdir: str) -> None:
 
 def export(workdir: str, out: str, step: int | None = None, dtype: str | None = None) -> Path:
     """Writes the HF directory for `step` (default: latest) of the run in `workdir`; returns its path."""
+    import tempfile
+
     from cast_jax.weights import save_hf
 
     check_has_checkpoint(workdir)
-    checkpoint = load_checkpoint(workdir, step)
-    task = checkpoint.task
-    if not isinstance(task, VLATask):
-        raise ExportError(f"{workdir}: only PaliGemma VLA runs export to Hugging Face, not {checkpoint.config.task}")
-    dst = save_hf(checkpoint.params, task.model_config, out, dtype=dtype, tokenizer=task.text_tokenizer.model_path,
-                  action_tokenizer=task.action_tokenizer, progress=True)
+    run = open_run(workdir, step)
+    if run.metadata.get("policy") != vla_policy.KIND:
+        raise ExportError(f"{workdir}: only PaliGemma VLA runs export to Hugging Face, not {run.config['task']}")
+    policy = vla_policy.VLAPolicy.from_metadata(run.metadata, run.restore_params(
+        vla_policy.VLAPolicy.abstract_params(run.metadata)))
+    with tempfile.TemporaryDirectory() as tmp:
+        spm = Path(tmp) / "tokenizer.model"
+        spm.write_bytes(policy.tokenizer.model_bytes())
+        dst = save_hf(policy.params, policy.model_config, out, dtype=dtype, tokenizer=spm,
+                      action_tokenizer=policy.action_tokenizer, progress=True)
     (dst / "dataset_statistics.json").write_text(json.dumps(
-        {"datasets": task.norm.to_list(),
-         "convention": "raw = normalized * scale + offset (per action dimension); metres = raw * waypoint_spacing"},
+        {"action_normalization": run.metadata["action_normalization"],
+         "metres_per_unit": run.metadata["metres_per_unit"],
+         "convention": "raw = normalized * scale + center (per action dimension); metres = raw * metres_per_unit"},
         indent=2) + "\n")
-    run = {"step": checkpoint.step, "max_prefix_len": task.max_prefix_len, "config": checkpoint.config.to_dict()}
-    (dst / "cast_jax_run.json").write_text(json.dumps(run, indent=2, default=str) + "\n")
+    info = {"step": run.step, "tokenizer": {k: v for k, v in run.metadata["tokenizer"].items() if k != "model_b64"},
+            "config": run.config}
+    (dst / "cast_jax_run.json").write_text(json.dumps(info, indent=2, default=str) + "\n")
     return dst
 
 

@@ -22,11 +22,13 @@ SOURCE = Path(__file__).resolve().parents[1] / PACKAGE
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["cast_jax", "cast_jax.errors", "cast_jax.atomic_commands", "cast_jax.cli"]),
     ("libraries", ["cast_jax.tokenizers", "cast_jax.models", "cast_jax.weights", "cast_jax.data",
-                   "cast_jax.augment"]),
+                   "cast_jax.augment.decompose"]),
     ("sim", ["cast_jax.sim"]),
     ("policies", ["cast_jax.policies"]),
     ("tasks", ["cast_jax.tasks"]),
     ("train", ["cast_jax.train"]),
+    # The CAST pipeline: atomic-policy sampling, oracle/VLM labels from sim, configs loaded like the trainer's.
+    ("augmentation", ["cast_jax.augment"]),
     ("entry points", ["cast_jax.demo", "cast_jax.evaluate", "cast_jax.export_hf", "cast_jax.convert"]),
 ]
 

@@ -1,6 +1,6 @@
-"""The model-ready batch: one preprocessing function shared by training and serving.
+"""The model-ready VLA batch: one preprocessing function shared by training and serving.
 
-`make_model_inputs` returns a dict of numpy arrays with leading batch axis B:
+`make_model_inputs` is the one constructor of `VLABatch` (a pytree of numpy arrays, leading batch axis B):
 
     image         uint8 [B, h, w, 3]        (window T > 1: [B, T, h, w, 3] plus image_mask bool [B, T])
                   raw pixels; the model scales to [-1, 1] on device (4x less host->device traffic).
@@ -13,6 +13,9 @@
     action_mask   bool  [B, H]               False on padded chunk steps (training only)
     dataset_id    int32 [B], branch_id int32 [B]   when given: index into DataPipeline.dataset_names and
                                              cast_jax.data.schema.Branch (hindsight 0, counterfactual 1, atomic 2)
+    episode_id    object [B], frame_index int32 [B]   host-side only, when the pipeline is asked for metadata
+
+Absent fields are None (no leaves), so a serving batch and a training batch are the same type.
 
 Text layout (cast_jax.tokenizers.prompt): [BOS] prompt ["\\n"] | action tokens [EOS] | padding. At serving
 time (actions=None) only the prefix is laid out: L = max_prefix_len and no loss mask is meaningful.
@@ -20,12 +23,17 @@ time (actions=None) only the prefix is laid out: L = max_prefix_len and no loss 
 
 from __future__ import annotations
 
+import base64
 import dataclasses
+import hashlib
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
+from cast_jax.tokenizers import vocab
 from cast_jax.tokenizers.action import BinActionTokenizer
 from cast_jax.tokenizers.prompt import build_text_batch
 from cast_jax.tokenizers.text import TextTokenizer
@@ -33,16 +41,16 @@ from cast_jax.tokenizers.text import TextTokenizer
 
 @dataclasses.dataclass(frozen=True)
 class TokenizerSpec:
-    """Everything that fixes the token layout; saved with checkpoints so serving matches training.
+    """Everything that fixes the token layout; stored in checkpoints (`to_metadata`) so serving matches training.
 
     Attributes:
-      spm_model_path: sentencepiece model file.
+      spm_model: the sentencepiece model: a file, or its serialized bytes.
       action: the action-bin tokenizer (bins, horizon, dim, first id).
       max_prefix_len: room for BOS + prompt + newline (longer prompts are truncated).
       prompt_template: how an instruction becomes the prompt text ("{instruction}" is replaced).
     """
 
-    spm_model_path: str
+    spm_model: str | bytes
     action: BinActionTokenizer
     max_prefix_len: int = 32
     prompt_template: str = "{instruction}"
@@ -51,14 +59,67 @@ class TokenizerSpec:
     def max_suffix_len(self) -> int:
         return self.action.num_tokens + 1  # + EOS
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"spm_model_path": self.spm_model_path, "action": self.action.to_dict(),
-                "max_prefix_len": self.max_prefix_len, "prompt_template": self.prompt_template}
+    def model_bytes(self) -> bytes:
+        return self.spm_model if isinstance(self.spm_model, bytes) else Path(self.spm_model).read_bytes()
+
+    def to_metadata(self) -> dict[str, Any]:
+        """JSON with the sentencepiece model embedded (a checkpoint must not depend on a file elsewhere)."""
+        model = self.model_bytes()
+        return {"model_b64": base64.b64encode(model).decode(), "sha256": hashlib.sha256(model).hexdigest(),
+                "action": self.action.to_dict(), "max_prefix_len": self.max_prefix_len,
+                "prompt_template": self.prompt_template}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TokenizerSpec:
-        return cls(spm_model_path=d["spm_model_path"], action=BinActionTokenizer.from_dict(d["action"]),
+    def from_metadata(cls, d: Mapping[str, Any]) -> TokenizerSpec:
+        return cls(spm_model=base64.b64decode(d["model_b64"]), action=BinActionTokenizer.from_dict(d["action"]),
                    max_prefix_len=int(d["max_prefix_len"]), prompt_template=d["prompt_template"])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class VLABatch:
+    """The model-ready VLA batch (module docstring); built by `make_model_inputs` only."""
+
+    image: np.ndarray
+    tokens: np.ndarray
+    input_mask: np.ndarray
+    mask_ar: np.ndarray
+    loss_mask: np.ndarray
+    image_mask: np.ndarray | None = None
+    actions: np.ndarray | None = None
+    action_mask: np.ndarray | None = None
+    dataset_id: np.ndarray | None = None
+    branch_id: np.ndarray | None = None
+    episode_id: np.ndarray | None = None
+    frame_index: np.ndarray | None = None
+
+    def with_metadata(self, episode_id: np.ndarray, frame_index: np.ndarray) -> VLABatch:
+        return dataclasses.replace(self, episode_id=episode_id, frame_index=np.asarray(frame_index, np.int32))
+
+    def device_arrays(self) -> VLABatch:
+        """Without the host-side metadata (what goes to the devices)."""
+        return dataclasses.replace(self, episode_id=None, frame_index=None)
+
+    @classmethod
+    def fake(cls, batch_size: int = 2, *, image_size: int = 28, prefix_len: int = 8, horizon: int = 4,
+             action_dim: int = 2, first_action_id: int = 300, seed: int = 0) -> VLABatch:
+        """A well-formed training batch of random content (tests): BOS, a random prompt, "\\n", then action
+        tokens and EOS, every step real."""
+        rng = np.random.default_rng(seed)
+        suffix = horizon * action_dim + 1
+        length = prefix_len + suffix
+        tokens = np.zeros((batch_size, length), np.int32)
+        tokens[:, 0] = vocab.BOS_ID
+        tokens[:, 1:prefix_len] = rng.integers(4, 100, (batch_size, prefix_len - 1))
+        tokens[:, prefix_len:length - 1] = first_action_id + rng.integers(0, 8, (batch_size, suffix - 1))
+        tokens[:, -1] = vocab.EOS_ID
+        mask_ar = np.arange(length)[None].repeat(batch_size, 0) >= prefix_len
+        return cls(image=rng.integers(0, 256, (batch_size, image_size, image_size, 3), dtype=np.uint8),
+                   tokens=tokens, input_mask=np.ones((batch_size, length), bool), mask_ar=mask_ar,
+                   loss_mask=mask_ar.copy(),
+                   actions=rng.uniform(-1, 1, (batch_size, horizon, action_dim)).astype(np.float32),
+                   action_mask=np.ones((batch_size, horizon), bool),
+                   dataset_id=np.zeros(batch_size, np.int32), branch_id=np.zeros(batch_size, np.int32))
 
 
 class PromptEncoder:
@@ -66,7 +127,7 @@ class PromptEncoder:
 
     def __init__(self, spec: TokenizerSpec, max_cache: int = 100_000):
         self.spec = spec
-        self.text = TextTokenizer(spec.spm_model_path)
+        self.text = TextTokenizer(spec.spm_model)
         self._cache: dict[str, list[int]] = {}
         self._max_cache = max_cache
 
@@ -89,7 +150,7 @@ def make_model_inputs(
     image_mask: np.ndarray | None = None,
     dataset_id: np.ndarray | None = None,
     branch_id: np.ndarray | None = None,
-) -> dict[str, np.ndarray]:
+) -> VLABatch:
     """Raw frames + instructions (+ normalized actions) -> the model-ready batch (module docstring).
 
     Args:
@@ -137,4 +198,4 @@ def make_model_inputs(
         out["dataset_id"] = np.asarray(dataset_id, np.int32)
     if branch_id is not None:
         out["branch_id"] = np.asarray(branch_id, np.int32)
-    return out
+    return VLABatch(**out)

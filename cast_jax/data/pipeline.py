@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from cast_jax.data import batches, frames, mixture, rlds, statistics, trajectory
 from cast_jax.data.config import DataSource, Normalization, PipelineConfig, to_dict
+from cast_jax.data.normalization import ActionNormalization
 from cast_jax.data.schema import BRANCH_NAMES
 
 log = logging.getLogger(__name__)
@@ -168,10 +169,14 @@ class DataPipeline:
             "groups": {g: st.to_json() for g, st in self.statistics.items()},
         }
 
-    def normalization(self, dataset_id: int) -> tuple[np.ndarray, np.ndarray]:
-        """(center [D], scale [D]) of a source: raw = normalized * scale + center (for serving/metrics)."""
+    def normalization(self, dataset_id: int) -> ActionNormalization:
+        """The action-normalization map of source `dataset_id` (its statistics group's, for serving/metrics)."""
         s = self._sources[dataset_id]
-        return statistics.affine_params(self.statistics[s.spec.group], self.config.normalization, s.unnormalized_dims)
+        return self.statistics[s.spec.group].normalization(self.config.normalization, s.unnormalized_dims)
+
+    def normalizations(self) -> dict[str, ActionNormalization]:
+        """{dataset name: map} in dataset_id order (what checkpoints store as "action_normalization")."""
+        return {name: self.normalization(i) for i, name in enumerate(self.dataset_names)}
 
     def clip_fractions(self) -> dict[str, list[float]]:
         """Per dataset, the [D] fraction of targets outside [-1, 1] after normalization (clipped by tokens)."""
@@ -288,15 +293,13 @@ class DataPipeline:
 
     def _frames(self, source: _Source) -> tf.data.Dataset:
         cfg = self.config
-        center, scale = statistics.affine_params(
-            self.statistics[source.spec.group], cfg.normalization, source.unnormalized_dims
-        )
+        norm = self.normalization(source.index)
         clip = cfg.clip_actions
 
         def to_frames(seed, traj):
             targets, mask = self._targets(source, traj)
             traj, selected = source.select_frames(traj, targets)
-            targets = statistics.normalize(targets, center, scale)
+            targets = norm.normalize(targets)
             if clip:
                 targets = tf.clip_by_value(targets, -1.0, 1.0)
             targets = tf.where(mask[..., None], targets, 0.0)  # padded steps are exactly 0 after normalizing
@@ -420,12 +423,14 @@ class DataPipeline:
     def __iter__(self) -> DataPipeline:
         return self
 
-    def __next__(self) -> dict[str, np.ndarray]:
+    def __next__(self) -> batches.VLABatch | dict[str, np.ndarray]:
         batch = next(self._guarded(self._iterator))
         return self.to_model_batch({k: v.numpy() for k, v in batch.items()})
 
-    def to_model_batch(self, frame_batch: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """A numpy frame batch (`tf_dataset` element) -> the model-ready dict of cast_jax.data.batches."""
+    def to_model_batch(self, frame_batch: Mapping[str, np.ndarray]) -> batches.VLABatch | dict[str, np.ndarray]:
+        """A numpy frame batch (`tf_dataset` element) -> with a tokenizer, the VLABatch of cast_jax.data.batches;
+        without one, the frame dict (image, image_mask, instruction, actions, action_mask, dataset_id, branch_id)
+        that a model family turns into its own batch. `metadata` adds episode_id and frame_index."""
         window = self.config.trajectory.window
         image = frame_batch["image"]
         image_mask = frame_batch["image_mask"]
@@ -437,16 +442,16 @@ class DataPipeline:
                    "branch_id": frame_batch["branch_id"]}
             if image_mask is not None:
                 out["image_mask"] = image_mask
-        else:
-            out = batches.make_model_inputs(
-                image, list(frame_batch["instruction"]), frame_batch["actions"], encoder=self._encoder,
-                action_mask=frame_batch["action_mask"], image_mask=image_mask,
-                dataset_id=frame_batch["dataset_id"], branch_id=frame_batch["branch_id"],
-            )
-        if self.metadata:
-            out["episode_id"] = frame_batch["episode_id"]
-            out["frame_index"] = frame_batch["frame_index"]
-        return out
+            if self.metadata:
+                out["episode_id"] = frame_batch["episode_id"]
+                out["frame_index"] = frame_batch["frame_index"]
+            return out
+        batch = batches.make_model_inputs(
+            image, list(frame_batch["instruction"]), frame_batch["actions"], encoder=self._encoder,
+            action_mask=frame_batch["action_mask"], image_mask=image_mask,
+            dataset_id=frame_batch["dataset_id"], branch_id=frame_batch["branch_id"],
+        )
+        return batch.with_metadata(frame_batch["episode_id"], frame_batch["frame_index"]) if self.metadata else batch
 
     # --- resume ------------------------------------------------------------------------------------
 

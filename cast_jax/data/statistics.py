@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from cast_jax.data.config import Normalization
+from cast_jax.data.normalization import ActionNormalization
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +56,10 @@ class ActionStatistics:
     def dim(self) -> int:
         return len(self.mean)
 
+    def normalization(self, mode: Normalization | str, unnormalized_dims: Sequence[int] = ()) -> ActionNormalization:
+        """The affine map that `mode` derives from these statistics (see `normalization_of`)."""
+        return normalization_of(self, mode, unnormalized_dims)
+
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         for k in ("mean", "std", "min", "max", "p01", "p99"):
@@ -81,7 +86,7 @@ class ActionStatistics:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Normalization: one affine map per dimension, x_norm = (x - center) / scale.
+# Normalization maps derived from the statistics (cast_jax/data/normalization.py).
 
 
 def degenerate_dims(stats: ActionStatistics, mode: Normalization, eps: float = 1e-6) -> np.ndarray:
@@ -95,10 +100,10 @@ def degenerate_dims(stats: ActionStatistics, mode: Normalization, eps: float = 1
     return np.zeros(stats.dim, bool)
 
 
-def affine_params(
+def normalization_of(
     stats: ActionStatistics, mode: Normalization | str, unnormalized_dims: Sequence[int] = ()
-) -> tuple[np.ndarray, np.ndarray]:
-    """-> (center [D], scale [D]) float32.
+) -> ActionNormalization:
+    """The affine map that `mode` derives from `stats`.
 
     Masked dimensions get (0, 1). Degenerate dimensions are only centred (scale 1), so a constant
     action becomes exactly 0 instead of a division by ~0.
@@ -120,17 +125,7 @@ def affine_params(
         if dims.min() < 0 or dims.max() >= d:
             raise ValueError(f"unnormalized_dims {list(unnormalized_dims)} out of range for D={d}")
         center[dims], scale[dims] = 0.0, 1.0
-    return center.astype(np.float32), scale.astype(np.float32)
-
-
-def normalize(x, center: np.ndarray, scale: np.ndarray):
-    """[..., D] raw -> normalized (numpy or TF tensors alike)."""
-    return (x - center) / scale
-
-
-def unnormalize(x, center: np.ndarray, scale: np.ndarray):
-    """[..., D] normalized -> raw (numpy or TF tensors alike)."""
-    return x * scale + center
+    return ActionNormalization(mode, center, scale)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -208,8 +203,8 @@ def compute_statistics(
     )
     clip = {}
     for mode in Normalization:
-        center, scale = affine_params(partial, mode, unnormalized_dims)
-        clip[mode.value] = (np.abs(normalize(sample, center, scale)) > 1 + 1e-6).mean(0)  # not float round-off
+        normalized = normalization_of(partial, mode, unnormalized_dims).normalize(sample)
+        clip[mode.value] = (np.abs(normalized) > 1 + 1e-6).mean(0)  # not float round-off
     for mode, name in ((Normalization.NORMAL, "std"), (Normalization.BOUNDS, "p99 - p01"),
                        (Normalization.MINMAX, "max - min")):
         bad = np.flatnonzero(degenerate_dims(partial, mode))

@@ -62,6 +62,19 @@ def ddim_timesteps(schedule: Schedule, num_steps: int, eta: float = 0.0) -> tupl
     return steps, eta
 
 
+SAMPLERS = ("ddpm", "ddim")
+
+
+def sampler_timesteps(schedule: Schedule, method: str, ddim_steps: int = 5, eta: float = 0.0
+                      ) -> tuple[np.ndarray, float]:
+    """(timesteps, eta) of a sampler by name: "ddpm" (every step, ancestral) or "ddim" (`ddim_steps`, `eta`)."""
+    if method == "ddpm":
+        return ddpm_timesteps(schedule)
+    if method == "ddim":
+        return ddim_timesteps(schedule, ddim_steps, eta)
+    raise ValueError(f"sampler method {method!r}: expected one of {SAMPLERS}")
+
+
 def sample(
     denoise: Denoiser,
     schedule: Schedule,

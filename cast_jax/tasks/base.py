@@ -9,8 +9,8 @@ previous `metadata()` returned when resuming or loading a checkpoint: a task mus
 stored (dataset statistics, tokenizer) instead of recomputing it, so a resumed or served model sees
 exactly the preprocessing it was trained with.
 
-Batches are dicts of numpy arrays with a leading (per-host) batch axis; the trainer assembles the global
-batch across hosts and shards it over the mesh's ("data", "fsdp") axes.
+Batches are typed pytrees of numpy arrays with a leading (per-host) batch axis (`VLABatch`, `AtomicBatch`);
+the trainer assembles the global batch across hosts and shards it over the mesh's ("data", "fsdp") axes.
 """
 
 from __future__ import annotations
@@ -21,10 +21,11 @@ from typing import Any, Protocol
 
 import jax
 import ml_collections
-import numpy as np
+
+from cast_jax.policies import Policy
 
 Params = Any
-Batch = dict[str, Any]
+Batch = Any  # a pytree of arrays with a leading batch axis (VLABatch, AtomicBatch)
 Metrics = dict[str, jax.Array]
 # An evaluation metric as (sum, count) over the examples of one batch, so the trainer's average over the
 # whole held-out split is exact, also for per-group metrics (per branch, per dataset) that a batch may
@@ -47,14 +48,6 @@ class DataStream(Protocol):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Continue from a position returned by `get_state` (called before iterating)."""
-        ...
-
-
-class Policy(Protocol):
-    """A trained model wrapped for acting; built by `Task.make_policy` (see cast_jax/policy.py)."""
-
-    def act(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """image uint8 [H, W, 3], instruction text -> the un-normalized action chunk [horizon, action_dim]."""
         ...
 
 
@@ -103,7 +96,8 @@ class Task(Protocol):
         ...
 
     def make_policy(self, params: Params) -> Policy:
-        """Wraps trained parameters (host or device arrays) for acting, with the training preprocessing."""
+        """Wraps trained parameters (host or device arrays) for acting, with the training preprocessing (the
+        policy `cast_jax.policies.load` builds from this task's checkpoints)."""
         ...
 
 

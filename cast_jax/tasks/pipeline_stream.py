@@ -9,14 +9,12 @@ stream file was pruned resumes with a fresh stream and says so.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import ml_collections
-import numpy as np
 from etils import epath
 
-from cast_jax.data.batches import TokenizerSpec
 from cast_jax.data.config import DataSource, FrameConfig, Normalization, PipelineConfig, TrajectoryConfig
 from cast_jax.data.pipeline import DataPipeline
 from cast_jax.data.schema import BRANCH_NAMES
@@ -24,8 +22,29 @@ from cast_jax.errors import ConfigError
 from cast_jax.tasks.base import Batch
 
 
-def pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size: int, image_size: int,
-                    horizon: int) -> PipelineConfig:
+def pipeline_config(config: ml_collections.ConfigDict, sources: Sequence[DataSource], *,
+                    trajectory: TrajectoryConfig, frames: FrameConfig, normalization: Normalization,
+                    batch_size: int, episode_buffer: int | None = None) -> PipelineConfig:
+    """A PipelineConfig with the run-level fields every task shares: clipping, shuffle buffer, threads, seed
+    and the statistics cache under config.cache_dir."""
+    extra = {} if episode_buffer is None else {"episode_buffer": episode_buffer}
+    return PipelineConfig(
+        sources=tuple(sources),
+        trajectory=trajectory,
+        frames=frames,
+        batch_size=batch_size,
+        normalization=normalization,
+        clip_actions=True,
+        shuffle_buffer=config.data.shuffle_buffer,
+        num_threads=config.data.num_threads,
+        seed=config.seed,
+        statistics_dir=str(epath.Path(config.cache_dir).expanduser() / "statistics"),
+        **extra,
+    )
+
+
+def vla_pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size: int, image_size: int,
+                        horizon: int) -> PipelineConfig:
     """One source per (dataset, branch with weight > 0), in the order of the branch schema (hindsight,
     counterfactual, atomic), so `dataset_id`s are stable; all branches of a dataset share its statistics."""
     d = config.data
@@ -40,33 +59,25 @@ def pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size
                 sources.append(DataSource(name=name, data_dir=d.data_dir, split=split, branches=(branch,),
                                           weight=weight, stats_group=name, label=f"{name}/{branch}",
                                           allow_short_episodes=branch == "atomic"))
-    return PipelineConfig(
-        sources=tuple(sources),
-        trajectory=TrajectoryConfig(horizon=horizon),
+    return pipeline_config(
+        config, sources, trajectory=TrajectoryConfig(horizon=horizon),
         frames=FrameConfig(image_size=(image_size, image_size), augment=d.augment and split == d.train_split),
-        batch_size=batch_size,
-        normalization=Normalization(d.normalization),
-        clip_actions=True,
-        shuffle_buffer=d.shuffle_buffer,
-        num_threads=d.num_threads,
-        seed=config.seed,
-        statistics_dir=str(epath.Path(config.cache_dir).expanduser() / "statistics"),
-    )
+        normalization=Normalization(d.normalization), batch_size=batch_size)
 
 
 class PipelineStream:
     """A DataPipeline whose position survives restarts (see the module docstring).
 
-    `to_batch` maps each pipeline batch to the task's batch (e.g. instructions to command ids); the
-    default keeps the numeric arrays (strings cannot go to a device).
+    `to_batch` maps each pipeline batch to the task's batch (e.g. instructions to command ids); by default
+    the pipeline's batch is the task's (a VLABatch).
     """
 
     def __init__(self, pipeline: DataPipeline, state_dir: str | None, keep: int,
-                 to_batch: Callable[[dict[str, np.ndarray]], Batch] | None = None):
+                 to_batch: Callable[[Any], Batch] | None = None):
         self.pipeline = pipeline
         self.state_dir = epath.Path(state_dir) / f"process_{pipeline.process_index}" if state_dir else None
         self.keep = keep
-        self.to_batch = to_batch or numeric_arrays
+        self.to_batch = to_batch or (lambda batch: batch)
         self._count = 0
 
     def __iter__(self) -> Iterator[Batch]:
@@ -99,21 +110,3 @@ class PipelineStream:
             prefix = index.name[: -len(".index")]
             for f in self.state_dir.glob(prefix + "*"):
                 f.unlink()
-
-
-def numeric_arrays(batch: dict[str, np.ndarray]) -> Batch:
-    return {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype != object}
-
-
-def normalization_entries(pipeline: DataPipeline, metres_per_unit: float) -> list[dict[str, Any]]:
-    """Per-source (dataset_id) affine maps in the VLA's metadata format."""
-    out = []
-    for i, name in enumerate(pipeline.dataset_names):
-        center, scale = pipeline.normalization(i)
-        out.append({"name": name, "offset": np.asarray(center).tolist(), "scale": np.asarray(scale).tolist(),
-                    "waypoint_spacing": metres_per_unit})
-    return out
-
-
-def tokenizer_spec(spm_path: str, action, max_prefix_len: int) -> TokenizerSpec:
-    return TokenizerSpec(spm_model_path=spm_path, action=action, max_prefix_len=max_prefix_len)

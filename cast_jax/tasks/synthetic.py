@@ -13,10 +13,11 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from typing import Any
 
+import jax
 import numpy as np
 
-from cast_jax.tasks.base import Batch
-from cast_jax.tokenizers import BinActionTokenizer, TextTokenizer, build_text_batch
+from cast_jax.data.batches import PromptEncoder, TokenizerSpec, VLABatch, make_model_inputs
+from cast_jax.data.normalization import ActionNormalization
 
 INSTRUCTIONS: tuple[str, ...] = (
     "go forward",
@@ -28,6 +29,7 @@ INSTRUCTIONS: tuple[str, ...] = (
 )
 DATASETS: tuple[str, ...] = ("synthetic_a", "synthetic_b")
 NUM_BRANCHES = 3
+METRES_PER_UNIT = 1.0
 
 
 def base_chunk(instruction_index: int, horizon: int) -> np.ndarray:
@@ -39,26 +41,22 @@ def base_chunk(instruction_index: int, horizon: int) -> np.ndarray:
 
 
 class SyntheticVLAStream:
-    """Endless batches in the model-ready layout of cast_jax/data (see `make_batch`)."""
+    """Endless VLABatches in the model-ready layout of cast_jax/data (see `make_batch`)."""
 
-    def __init__(self, text_tokenizer: TextTokenizer, action_tokenizer: BinActionTokenizer, *, batch_size: int,
-                 image_size: int, max_prefix_len: int, seed: int, process_index: int = 0, process_count: int = 1,
-                 instructions: Sequence[str] = INSTRUCTIONS):
+    def __init__(self, tokenizer: TokenizerSpec, *, batch_size: int, image_size: int, seed: int,
+                 process_index: int = 0, process_count: int = 1, instructions: Sequence[str] = INSTRUCTIONS):
         """`batch_size` is the global batch; this host yields batch_size // process_count rows of it."""
-        if action_tokenizer.action_dim != 2:
-            raise ValueError(f"the synthetic stream makes (dx, dy) actions, not {action_tokenizer.action_dim}-d ones")
-        self.text_tokenizer = text_tokenizer
-        self.action_tokenizer = action_tokenizer
+        if tokenizer.action.action_dim != 2:
+            raise ValueError(f"the synthetic stream makes (dx, dy) actions, not {tokenizer.action.action_dim}-d ones")
+        self.encoder = PromptEncoder(tokenizer)
         self.batch_size = batch_size
         self.image_size = image_size
-        self.max_prefix_len = max_prefix_len
         self.seed = seed
         if batch_size % process_count:
             raise ValueError(f"batch size {batch_size} does not divide over {process_count} hosts")
         local = batch_size // process_count
         self.rows = slice(process_index * local, (process_index + 1) * local)
         self.instructions = tuple(instructions)
-        self._prompt_ids = [text_tokenizer.encode(s) for s in self.instructions]
         self._index = 0
 
     def get_state(self) -> dict[str, Any]:
@@ -67,17 +65,17 @@ class SyntheticVLAStream:
     def set_state(self, state: dict[str, Any]) -> None:
         self._index = int(state["index"])
 
-    def __iter__(self) -> Iterator[Batch]:
+    def __iter__(self) -> Iterator[VLABatch]:
         while True:
-            batch = {k: v[self.rows] for k, v in self.make_batch(self._index).items()}
+            batch = jax.tree.map(lambda v: v[self.rows], self.make_batch(self._index))
             self._index += 1
             yield batch
 
-    def make_batch(self, index: int) -> Batch:
-        """Global batch number `index`: image uint8 [B, S, S, 3]; tokens int32, input_mask, mask_ar,
-        loss_mask bool [B, L]; actions float32 [B, H, 2]; action_mask bool [B, H]; dataset_id, branch_id int32 [B]."""
+    def make_batch(self, index: int) -> VLABatch:
+        """Global batch number `index` (image uint8 [B, S, S, 3], actions float32 [B, H, 2], every step real,
+        random dataset_id and branch_id), laid out by `make_model_inputs` as the input pipeline's are."""
         rng = np.random.default_rng([self.seed, index])
-        b, s, h = self.batch_size, self.image_size, self.action_tokenizer.horizon
+        b, s, h = self.batch_size, self.image_size, self.encoder.spec.action.horizon
         which = rng.integers(0, len(self.instructions), b)
         offset = rng.uniform(-1.0, 1.0, b)
         image = np.full((b, s, s, 3), 20, np.uint8)
@@ -88,24 +86,11 @@ class SyntheticVLAStream:
             image[i, rows[i]:rows[i] + side, cols[i]:cols[i] + side] = (230, 200, 60)
         actions = np.stack([base_chunk(w, h) for w in which]).astype(np.float32)
         actions[..., 1] += 0.2 * offset[:, None] * (actions[..., 0] != 0)  # steer towards the square
-        text = build_text_batch([self._prompt_ids[w] for w in which],
-                                list(self.action_tokenizer.encode(actions)),
-                                max_prefix_len=self.max_prefix_len,
-                                max_suffix_len=self.action_tokenizer.num_tokens + 1,
-                                newline_id=self.text_tokenizer.newline_id)
-        return {
-            "image": image,
-            "tokens": text["tokens"],
-            "input_mask": text["input_mask"],
-            "mask_ar": text["mask_ar"],
-            "loss_mask": text["loss_mask"],
-            "actions": actions,
-            "action_mask": np.ones((b, h), bool),
-            "dataset_id": rng.integers(0, len(DATASETS), b).astype(np.int32),
-            "branch_id": rng.integers(0, NUM_BRANCHES, b).astype(np.int32),
-        }
+        return make_model_inputs(image, [self.instructions[w] for w in which], actions, encoder=self.encoder,
+                                 dataset_id=rng.integers(0, len(DATASETS), b),
+                                 branch_id=rng.integers(0, NUM_BRANCHES, b))
 
 
-def dataset_metadata() -> list[dict[str, Any]]:
-    """Per-dataset normalization of the synthetic stream (identity affine maps, spacing 1 m)."""
-    return [{"name": n, "offset": [0.0, 0.0], "scale": [1.0, 1.0], "waypoint_spacing": 1.0} for n in DATASETS]
+def normalizations() -> dict[str, ActionNormalization]:
+    """Per-dataset normalization of the synthetic stream: identity maps (its actions are already in [-1, 1])."""
+    return {name: ActionNormalization.identity(2) for name in DATASETS}

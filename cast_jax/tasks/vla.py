@@ -12,10 +12,8 @@ init_from, cache_dir, batch_size, eval.batch_size, seed.
 
 from __future__ import annotations
 
-import base64
 import dataclasses
 import functools
-import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -26,21 +24,19 @@ import numpy as np
 import optax
 from etils import epath
 
+from cast_jax.data.batches import TokenizerSpec, VLABatch
+from cast_jax.data.normalization import ActionNormalization, maps_from_json, maps_to_json
 from cast_jax.data.schema import BRANCH_NAMES
 from cast_jax.errors import ConfigError
-from cast_jax.models import decode
 from cast_jax.models.paligemma import PaliGemma, PaliGemmaConfig, get_config
 from cast_jax.models.paligemma import init_params as init_paligemma
+from cast_jax.policies import vla as vla_policy
 from cast_jax.tasks import synthetic
-from cast_jax.tasks.base import Batch, DataStream, Metrics, Params, SumCount
-from cast_jax.tokenizers import BinActionTokenizer, TextTokenizer, VocabLayout, build_text_sequence
-from cast_jax.tokenizers.training import train_sentencepiece
+from cast_jax.tasks.base import DataStream, Metrics, Params, SumCount
+from cast_jax.tokenizers import BinActionTokenizer, TextTokenizer, VocabLayout
+from cast_jax.tokenizers.training import cached_sentencepiece
 
 DEMO_HINT = "To see the whole system work without weights or data, run `python -m cast_jax.demo`."
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 def build_model_config(model: ml_collections.ConfigDict, vocab: VocabLayout) -> PaliGemmaConfig:
@@ -53,37 +49,6 @@ def build_model_config(model: ml_collections.ConfigDict, vocab: VocabLayout) -> 
     except TypeError as e:
         raise ConfigError(f"config.model.vision / config.model.text: {e}") from e
     return dataclasses.replace(base, vision=vision, text=text, vocab=vocab)
-
-
-@dataclasses.dataclass(frozen=True)
-class DatasetNorm:
-    """Per-dataset affine normalization of actions, raw = normalized * scale + offset, raw in waypoint-spacing
-    units; metres = raw * waypoint_spacing. Arrays are [num_datasets, D]."""
-
-    names: tuple[str, ...]
-    offset: np.ndarray
-    scale: np.ndarray
-    spacing: np.ndarray  # [num_datasets]
-
-    @classmethod
-    def from_list(cls, entries: list[dict[str, Any]]) -> DatasetNorm:
-        return cls(names=tuple(e["name"] for e in entries),
-                   offset=np.asarray([e["offset"] for e in entries], np.float32),
-                   scale=np.asarray([e["scale"] for e in entries], np.float32),
-                   spacing=np.asarray([e["waypoint_spacing"] for e in entries], np.float32))
-
-    def to_list(self) -> list[dict[str, Any]]:
-        return [{"name": n, "offset": o.tolist(), "scale": s.tolist(), "waypoint_spacing": float(w)}
-                for n, o, s, w in zip(self.names, self.offset, self.scale, self.spacing, strict=True)]
-
-    def index(self, name: str | None) -> int:
-        if name is None:
-            if len(self.names) != 1:
-                raise ValueError(f"this model was trained on several datasets {self.names}; pass dataset=NAME")
-            return 0
-        if name not in self.names:
-            raise ValueError(f"unknown dataset {name!r}; this model knows {self.names}")
-        return self.names.index(name)
 
 
 class VLATask:
@@ -101,14 +66,19 @@ class VLATask:
             self.action_tokenizer = BinActionTokenizer(num_bins=a.num_bins, horizon=a.horizon, action_dim=a.dim,
                                                        first_token_id=vocab.first_action_id, low=a.low, high=a.high)
             self.max_prefix_len = config.max_prefix_len
-            self.norm = DatasetNorm.from_list(synthetic.dataset_metadata())
+            # The synthetic stream's (identity) maps until train_stream has built the pipeline's.
+            self.normalizations: dict[str, ActionNormalization] = synthetic.normalizations()
+            self.metres_per_unit = synthetic.METRES_PER_UNIT if config.data.source == "synthetic" \
+                else config.data.metres_per_unit
             self.statistics = None  # the pipeline's, once train_stream has built it
         else:
-            self._tokenizer_bytes = base64.b64decode(metadata["tokenizer"]["model_b64"])
+            spec = TokenizerSpec.from_metadata(metadata["tokenizer"])
+            self._tokenizer_bytes = spec.model_bytes()
             self.model_config = PaliGemmaConfig.from_dict(metadata["model"])
-            self.action_tokenizer = BinActionTokenizer.from_dict(metadata["action_tokenizer"])
-            self.max_prefix_len = metadata["max_prefix_len"]
-            self.norm = DatasetNorm.from_list(metadata["datasets"])
+            self.action_tokenizer = spec.action
+            self.max_prefix_len = spec.max_prefix_len
+            self.normalizations = maps_from_json(metadata["action_normalization"])
+            self.metres_per_unit = float(metadata["metres_per_unit"])
             self.statistics = metadata.get("statistics")
         self.model = PaliGemma(self.model_config)
         self.suffix_len = self.action_tokenizer.num_tokens + 1  # action tokens + EOS
@@ -135,17 +105,13 @@ class VLATask:
         """A small sentencepiece model trained on the instructions, cached by corpus and size."""
         corpus_file = self.config.tokenizer.train_corpus
         if corpus_file:
-            if not Path(corpus_file).is_file():
+            path = Path(corpus_file).expanduser()
+            if not path.is_file():
                 raise ConfigError(f"config.tokenizer.train_corpus={corpus_file!r}: no such file")
-            corpus = [line for line in Path(corpus_file).read_text().splitlines() if line.strip()]
+            corpus = [line for line in path.read_text().splitlines() if line.strip()]
         else:
             corpus = list(synthetic.INSTRUCTIONS) * 20
-        size = self.config.tokenizer.train_vocab_size
-        key = _sha256("\n".join(corpus).encode() + str(size).encode())[:16]
-        path = Path(self.config.cache_dir).expanduser() / "tokenizers" / f"{key}.model"
-        if not path.is_file():
-            train_sentencepiece(corpus, path, vocab_size=size)
-        return path.read_bytes()
+        return cached_sentencepiece(corpus, self.config.tokenizer.train_vocab_size, self.config.cache_dir)
 
     @functools.cached_property
     def text_tokenizer(self) -> TextTokenizer:
@@ -155,56 +121,52 @@ class VLATask:
             if not path.is_file():
                 raise ConfigError(f"config.tokenizer.path={str(path)!r}: no such file. {DEMO_HINT}")
             self._tokenizer_bytes = path.read_bytes()
-        path = Path(self.config.cache_dir).expanduser() / "tokenizers" / f"{_sha256(self._tokenizer_bytes)[:16]}.model"
-        if not path.is_file():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(self._tokenizer_bytes)
-        tokenizer = TextTokenizer(path)
+        tokenizer = TextTokenizer(self._tokenizer_bytes)
         base = getattr(self, "model_config", None)
         if base is not None and tokenizer.vocab_size != base.vocab.base_size:
             raise ConfigError(f"tokenizer has {tokenizer.vocab_size} pieces but the model's base vocabulary has "
                               f"{base.vocab.base_size} rows (config.model.vocab_base_size)")
         return tokenizer
 
+    def tokenizer_spec(self) -> TokenizerSpec:
+        """The token layout of training and serving (stored in the checkpoint with the model embedded)."""
+        self.text_tokenizer  # noqa: B018  (loads and checks the tokenizer bytes)
+        return TokenizerSpec(self._tokenizer_bytes, self.action_tokenizer, self.max_prefix_len)
+
     # -- Task protocol --------------------------------------------------------------------------------------
 
     def metadata(self) -> dict[str, Any]:
-        self.text_tokenizer  # noqa: B018  (makes sure the tokenizer bytes are loaded)
         return {
+            "policy": vla_policy.KIND,
             "model": self.model_config.to_dict(),
-            "action_tokenizer": self.action_tokenizer.to_dict(),
-            "max_prefix_len": self.max_prefix_len,
-            "datasets": self.norm.to_list(),
+            "tokenizer": self.tokenizer_spec().to_metadata(),
+            "action_normalization": maps_to_json(self.normalizations),
+            "metres_per_unit": self.metres_per_unit,
             "statistics": self.statistics,
-            "tokenizer": {"model_b64": base64.b64encode(self._tokenizer_bytes).decode(),
-                          "sha256": _sha256(self._tokenizer_bytes)},
         }
 
     def _stream(self, split: str, batch_size: int, seed: int, process_index: int, process_count: int,
                 train: bool) -> DataStream:
         if self.config.data.source == "synthetic":
             return synthetic.SyntheticVLAStream(
-                self.text_tokenizer, self.action_tokenizer, batch_size=batch_size,
-                image_size=self.model_config.vision.image_size, max_prefix_len=self.max_prefix_len, seed=seed,
-                process_index=process_index, process_count=process_count)
+                self.tokenizer_spec(), batch_size=batch_size, image_size=self.model_config.vision.image_size,
+                seed=seed, process_index=process_index, process_count=process_count)
         from cast_jax.data.pipeline import DataPipeline
         from cast_jax.tasks import pipeline_stream
 
         c = self.config
-        spec = pipeline_stream.tokenizer_spec(str(self.text_tokenizer.model_path), self.action_tokenizer,
-                                              self.max_prefix_len)
-        pipeline_config = pipeline_stream.pipeline_config(
+        pipeline_config = pipeline_stream.vla_pipeline_config(
             c, split=split, batch_size=batch_size // process_count, image_size=self.model_config.vision.image_size,
             horizon=self.action_tokenizer.horizon)
         # Held-out batches are drawn like training ones (the mixture, every branch) but from a fixed seed and
         # without augmentation, so every evaluation sees the same batches; an ordered pass would show one
         # source only within the first few batches.
-        pipeline = DataPipeline(pipeline_config, tokenizer=spec, process_index=process_index,
+        pipeline = DataPipeline(pipeline_config, tokenizer=self.tokenizer_spec(), process_index=process_index,
                                 process_count=process_count, train=True,
                                 statistics=(self.statistics or {}).get("groups"))
         if train:
             self.statistics = pipeline.statistics_json()
-            self.norm = DatasetNorm.from_list(pipeline_stream.normalization_entries(pipeline, c.data.metres_per_unit))
+            self.normalizations = pipeline.normalizations()
         state_dir = str(epath.Path(c.workdir) / "data_state") if train else None
         return pipeline_stream.PipelineStream(pipeline, state_dir, keep=c.checkpoint.keep)
 
@@ -241,7 +203,7 @@ class VLATask:
     def tokens_per_example(self) -> int:
         return self.model_config.vision.num_patches + self.max_prefix_len + self.suffix_len
 
-    def loss(self, params: Params, batch: Batch, rng: jax.Array) -> tuple[jax.Array, Metrics]:
+    def loss(self, params: Params, batch: VLABatch, rng: jax.Array) -> tuple[jax.Array, Metrics]:
         del rng  # no dropout
         logits, targets, weights = self._suffix_logits(params, batch)
         nll = optax.softmax_cross_entropy_with_integer_labels(logits, targets)
@@ -252,55 +214,54 @@ class VLATask:
         errors = self._action_errors(predicted[:, :-1], batch)
         return loss, {"token_accuracy": accuracy, **{k: s / jnp.maximum(c, 1.0) for k, (s, c) in errors.items()}}
 
-    def evaluate(self, params: Params, batch: Batch, rng: jax.Array) -> dict[str, SumCount]:
+    def evaluate(self, params: Params, batch: VLABatch, rng: jax.Array) -> dict[str, SumCount]:
         del rng  # greedy decoding
         prompt = self.prompt_only(batch)
-        tokens = self._generate(params, batch["image"], prompt)
+        tokens = self._generate(params, prompt)
         out = {f"decoded_{k}": v for k, v in self._action_errors(tokens, batch).items()}
         # Steerability probe: every example gets the next example's instruction (a cyclic shift).
-        shifted = {k: jnp.roll(v, 1, axis=0) for k, v in prompt.items()}
-        changed = jnp.any((shifted["tokens"] != prompt["tokens"]) & (prompt["input_mask"] | shifted["input_mask"]),
-                          axis=1)
-        other = self._generate(params, batch["image"], shifted)
+        shifted = dataclasses.replace(prompt, tokens=jnp.roll(prompt.tokens, 1, axis=0),
+                                      input_mask=jnp.roll(prompt.input_mask, 1, axis=0))
+        changed = jnp.any((shifted.tokens != prompt.tokens) & (prompt.input_mask | shifted.input_mask), axis=1)
+        other = self._generate(params, shifted)
         a, _ = self.action_tokenizer.decode(tokens)
         b, _ = self.action_tokenizer.decode(other)
         delta = jnp.nan_to_num(jnp.abs(a - b), nan=0.0).mean(axis=(1, 2))  # [B] normalized units
         weight = changed.astype(jnp.float32)
         out["steer/all"] = ((delta * weight).sum(), weight.sum())
         for i, name in enumerate(BRANCH_NAMES):
-            w = weight * (batch["branch_id"] == i)
+            w = weight * (batch.branch_id == i)
             out[f"steer/branch/{name}"] = ((delta * w).sum(), w.sum())
-        for i, name in enumerate(self.norm.names):
-            w = weight * (batch["dataset_id"] == i)
+        for i, name in enumerate(self.normalizations):
+            w = weight * (batch.dataset_id == i)
             out[f"steer/dataset/{name}"] = ((delta * w).sum(), w.sum())
         return out
 
-    def make_policy(self, params: Params) -> VLAPolicy:
-        return VLAPolicy(self, params)
+    def make_policy(self, params: Params) -> vla_policy.VLAPolicy:
+        return vla_policy.VLAPolicy.from_metadata(self.metadata(), params)
 
     # -- pieces ---------------------------------------------------------------------------------------------
 
-    def _suffix_logits(self, params: Params, batch: Batch) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def _suffix_logits(self, params: Params, batch: VLABatch) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Logits [B, M, V] at the M = H*D + 1 positions that predict the suffix, targets int [B, M],
         weights float [B, M] (the loss mask at the targets)."""
-        start = jnp.argmax(batch["loss_mask"], axis=1)  # first suffix token
+        start = jnp.argmax(batch.loss_mask, axis=1)  # first suffix token
         positions = start[:, None] - 1 + jnp.arange(self.suffix_len)[None]
-        logits = self.model.apply({"params": params}, batch["image"], batch["tokens"], batch["input_mask"],
-                                  batch["mask_ar"], logits_positions=positions)
-        targets = jnp.take_along_axis(batch["tokens"], positions + 1, axis=1)
-        weights = jnp.take_along_axis(batch["loss_mask"], positions + 1, axis=1).astype(jnp.float32)
+        logits = self.model.apply({"params": params}, batch.image, batch.tokens, batch.input_mask,
+                                  batch.mask_ar, logits_positions=positions)
+        targets = jnp.take_along_axis(batch.tokens, positions + 1, axis=1)
+        weights = jnp.take_along_axis(batch.loss_mask, positions + 1, axis=1).astype(jnp.float32)
         return logits, targets, weights
 
-    def _action_errors(self, tokens: jax.Array, batch: Batch) -> dict[str, SumCount]:
-        """Action tokens [B, H*D] vs batch["actions"] [B, H, D]: mean |error| of the normalized values, mean
+    def _action_errors(self, tokens: jax.Array, batch: VLABatch) -> dict[str, SumCount]:
+        """Action tokens [B, H*D] vs batch.actions [B, H, D]: mean |error| of the normalized values, mean
         per-step euclidean error in metres, and the fraction of valid (action-bin) tokens, as (sum, count).
         Masked steps and invalid tokens count as neither error nor weight."""
         predicted, valid = self.action_tokenizer.decode(tokens)
-        mask = valid & batch["action_mask"][..., None].astype(bool)
-        diff = jnp.where(mask, predicted - batch["actions"], 0.0)
-        ds = batch["dataset_id"]
-        scale, spacing = jnp.asarray(self.norm.scale)[ds], jnp.asarray(self.norm.spacing)[ds]
-        metres = jnp.linalg.norm(diff * scale[:, None] * spacing[:, None, None], axis=-1)  # [B, H]
+        mask = valid & batch.action_mask[..., None].astype(bool)
+        diff = jnp.where(mask, predicted - batch.actions, 0.0)
+        scales = jnp.asarray(np.stack([m.scale for m in self.normalizations.values()]))  # [num_datasets, D]
+        metres = jnp.linalg.norm(diff * scales[batch.dataset_id][:, None] * self.metres_per_unit, axis=-1)  # [B, H]
         step_mask = jnp.all(mask, axis=-1).astype(jnp.float32)
         f32 = lambda x: jnp.asarray(x, jnp.float32)
         return {"action_l1": (jnp.abs(diff).sum(), f32(mask.sum())),
@@ -308,65 +269,12 @@ class VLATask:
                 "action_valid": (f32(valid.sum()), f32(valid.size))}
 
     @staticmethod
-    def prompt_only(batch: Batch) -> dict[str, jax.Array]:
+    def prompt_only(batch: VLABatch) -> VLABatch:
         """The prefix of a training batch as an inference prompt (suffix turned into padding)."""
-        keep = batch["input_mask"].astype(bool) & ~batch["mask_ar"].astype(bool)
-        return {"tokens": jnp.where(keep, batch["tokens"], 0), "input_mask": keep, "mask_ar": jnp.zeros_like(keep)}
+        keep = batch.input_mask.astype(bool) & ~batch.mask_ar.astype(bool)
+        return VLABatch(image=batch.image, tokens=jnp.where(keep, batch.tokens, 0), input_mask=keep,
+                        mask_ar=jnp.zeros_like(keep), loss_mask=jnp.zeros_like(keep))
 
-    def action_logits_mask(self) -> np.ndarray:
-        """bool [V]: the tokens greedy decoding may emit: the action bins (a chunk has a fixed length)."""
-        mask = np.zeros(self.model_config.vocab_size, bool)
-        first = self.action_tokenizer.first_token_id
-        mask[first:first + self.action_tokenizer.num_bins] = True
-        return mask
-
-    def _generate(self, params: Params, image: jax.Array, prompt: dict[str, jax.Array]) -> jax.Array:
-        """Greedy action tokens int32 [B, H*D]."""
-        return decode.generate(self.model, params, image, prompt["tokens"], prompt["input_mask"], prompt["mask_ar"],
-                               max_new_tokens=self.action_tokenizer.num_tokens,
-                               logits_mask=jnp.asarray(self.action_logits_mask()))
-
-    def encode_prompt(self, instruction: str) -> dict[str, np.ndarray]:
-        """One instruction -> prompt arrays [L] (the layout of training, without the suffix)."""
-        seq = build_text_sequence(self.text_tokenizer.encode(instruction), None, max_prefix_len=self.max_prefix_len,
-                                  max_suffix_len=self.suffix_len, newline_id=self.text_tokenizer.newline_id)
-        return {k: seq[k] for k in ("tokens", "input_mask", "mask_ar")}
-
-
-class VLAPolicy:
-    """`act(image, instruction)` -> the un-normalized chunk [H, D] (waypoint-spacing units for navigation)."""
-
-    def __init__(self, task: VLATask, params: Params, dataset: str | None = None):
-        self.task = task
-        self.params = params
-        self.dataset_index = task.norm.index(dataset) if dataset or len(task.norm.names) == 1 else 0
-        self._act = jax.jit(self._act_tokens)
-
-    def _act_tokens(self, params, image, tokens, input_mask, mask_ar):
-        return self.task._generate(params, image, {"tokens": tokens, "input_mask": input_mask, "mask_ar": mask_ar})
-
-    def preprocess_image(self, image: np.ndarray) -> np.ndarray:
-        """uint8 [H, W, 3] -> uint8 [S, S, 3] at the model's resolution, resized by the input pipeline's own
-        decode/resize op (losslessly encoded first), so serving sees what training saw."""
-        image = np.asarray(image)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
-            raise ValueError(f"expected a uint8 [H, W, 3] image, got {image.dtype} {image.shape}")
-        size = self.task.model_config.vision.image_size
-        if image.shape[:2] == (size, size):
-            return image
-        import tensorflow as tf
-
-        from cast_jax.data.frames import decode_resize
-
-        return decode_resize(tf.io.encode_png(image), tf.constant(True), (size, size)).numpy()
-
-    def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """The greedy action tokens int32 [H*D] (what `act` decodes)."""
-        prompt = self.task.encode_prompt(instruction)
-        batch = [self.preprocess_image(image)[None]] + [prompt[k][None] for k in ("tokens", "input_mask", "mask_ar")]
-        return np.asarray(self._act(self.params, *batch))[0]
-
-    def act(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        normalized, _ = self.task.action_tokenizer.decode(self.act_tokens(image, instruction))
-        i = self.dataset_index
-        return (normalized * self.task.norm.scale[i] + self.task.norm.offset[i]).astype(np.float32)
+    def _generate(self, params: Params, prompt: VLABatch) -> jax.Array:
+        """Greedy action tokens int32 [B, H*D] (the policy's decoding)."""
+        return vla_policy.greedy_action_tokens(self.model, params, prompt, self.action_tokenizer)

@@ -91,6 +91,13 @@ class BinActionTokenizer:
         shape = (*tokens.shape[:-1], self.horizon, self.action_dim)
         return values.reshape(shape), valid.reshape(shape)
 
+    def logits_mask(self, vocab_size: int) -> np.ndarray:
+        """bool [vocab_size]: the tokens constrained decoding may emit (the action bins; a chunk has a fixed
+        length, so EOS never needs to be chosen)."""
+        mask = np.zeros(vocab_size, bool)
+        mask[self.first_token_id:self.first_token_id + self.num_bins] = True
+        return mask
+
     def to_dict(self) -> dict[str, Any]:
         return {"format_version": FORMAT_VERSION, "type": "uniform_bins", "order": "step_major",
                 **dataclasses.asdict(self)}

@@ -6,8 +6,9 @@ exercises every code path that the real one does.
 
 from __future__ import annotations
 
+import hashlib
 import io
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import sentencepiece as spm
@@ -38,3 +39,13 @@ def train_sentencepiece(corpus: Iterable[str], out_path: str | Path, vocab_size:
     )
     out_path.write_bytes(model.getvalue())
     return out_path
+
+
+def cached_sentencepiece(corpus: Sequence[str], vocab_size: int, cache_dir: str | Path) -> bytes:
+    """The serialized model `train_sentencepiece` makes of `corpus`, trained once per (corpus, size) and
+    kept under `cache_dir`/tokenizers/."""
+    key = hashlib.sha256("\n".join(corpus).encode() + str(vocab_size).encode()).hexdigest()[:16]
+    path = Path(cache_dir).expanduser() / "tokenizers" / f"{key}.model"
+    if not path.is_file():
+        train_sentencepiece(corpus, path, vocab_size=vocab_size)
+    return path.read_bytes()

@@ -1,6 +1,7 @@
 """Orbax checkpoints of a run: the train state plus everything needed to resume it or use it later.
 
-Layout: ``<workdir>/checkpoints/<step>/{state, meta}``. `state` is the TrainState (sharded arrays, written
+Layout: ``<workdir>/checkpoints/<step>/{state, meta}`` (cast_jax/policies/checkpoint.py reads it for inference).
+`state` is the TrainState (sharded arrays, written
 by every process as Orbax requires); `meta` is one JSON object::
 
     {"step": int, "config": <the run's full config>, "task": <Task.metadata(): dataset statistics,
@@ -14,7 +15,6 @@ The same code path serves local folders and gs:// URLs.
 from __future__ import annotations
 
 import json
-import os
 import signal
 from typing import Any
 
@@ -22,21 +22,15 @@ import jax
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
-from etils import epath
 from jax.experimental import multihost_utils
 
 from cast_jax.errors import ConfigError
+from cast_jax.policies.checkpoint import checkpoint_dir
 
 # Fields a resumed run may change: where and how often it logs and saves, how long it runs, its mesh.
 # Every other field must equal the stored one (it would change the model, the data or the optimizer).
 RESUMABLE_CHANGES = ("workdir", "num_steps", "log_interval", "eval_interval", "save_interval", "mesh", "checkpoint",
                      "metrics", "eval", "cache_dir", "init_from")
-
-
-def checkpoint_dir(workdir: str) -> epath.Path:
-    # Orbax needs absolute paths; a local workdir given relative to the current folder is made absolute here.
-    root = workdir if "://" in workdir else os.path.abspath(workdir)
-    return epath.Path(root) / "checkpoints"
 
 
 def make_manager(workdir: str, checkpoint: ml_collections.ConfigDict) -> ocp.CheckpointManager:
@@ -70,10 +64,6 @@ def save(manager: ocp.CheckpointManager, step: int, state: Any, config: ml_colle
             "data_state": gather_json(data_state)}
     return manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                       meta=ocp.args.JsonSave(meta)), force=force)
-
-
-def restore_meta(manager: ocp.CheckpointManager, step: int) -> dict[str, Any]:
-    return manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
 
 
 def restore_state(manager: ocp.CheckpointManager, step: int, target: Any) -> Any:

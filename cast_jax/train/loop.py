@@ -13,6 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cast_jax.errors import ConfigError
+from cast_jax.policies.checkpoint import inference_params_key
 from cast_jax.tasks.base import Batch, Task, build_task
 from cast_jax.train import checkpoints
 from cast_jax.train import mesh as mesh_lib
@@ -72,11 +73,11 @@ def build(config: ml_collections.ConfigDict, task: Task, devices=None) -> Run:
 
 def global_batch(local: Batch, sharding: jax.sharding.NamedSharding) -> Batch:
     """Per-host numpy batch -> global jax arrays sharded over the mesh (each host contributes its rows)."""
-    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
+    return jax.tree.map(lambda v: jax.make_array_from_process_local_data(sharding, np.asarray(v)), local)
 
 
 def _check_local_batch(batch: Batch, expected: int, what: str) -> None:
-    sizes = {k: np.shape(v)[0] for k, v in batch.items()}
+    sizes = {jax.tree_util.keystr(path): np.shape(v)[0] for path, v in jax.tree_util.tree_leaves_with_path(batch)}
     if set(sizes.values()) != {expected}:
         raise ValueError(f"{what} batch: expected {expected} examples per host on every key, got {sizes}")
 
@@ -192,7 +193,7 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
                 history = []
                 writer.write(step, last_metrics)
             if config.eval_interval and (step % config.eval_interval == 0 or step == config.num_steps):
-                params = state.ema if (state.ema is not None and config.eval.use_ema) else state.params
+                params = state.ema if inference_params_key(config) == "ema" else state.params
                 writer.write(step, evaluate(run, config, eval_step, params), prefix="val/")
                 throughput.start(step)  # evaluation time is not training throughput
             preempted = watch.reached(step)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cast_jax.atomic_policy import AtomicPolicy, chunk_to_poses
+from cast_jax.data.config import Normalization
+from cast_jax.data.normalization import ActionNormalization
+from cast_jax.policies import AtomicPolicy, chunk_to_poses
 
-BOUNDS = {"center": [0.8, 0.0], "scale": [0.5, 0.4]}
+BOUNDS = ActionNormalization(Normalization.MINMAX, [0.8, 0.0], [0.5, 0.4])
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +29,7 @@ def test_same_seed_same_chunks_and_batch_size_does_not_change_a_chunk(policy, ti
     np.testing.assert_array_equal(a, policy.sample(images, commands, seed=3))
     assert np.abs(policy.sample(images, commands, seed=4) - a).max() > 1e-3
     # Chunks come back in waypoint units: inside the un-normalized [-1, 1] box.
-    low, high = np.subtract(BOUNDS["center"], BOUNDS["scale"]), np.add(BOUNDS["center"], BOUNDS["scale"])
+    low, high = BOUNDS.center - BOUNDS.scale, BOUNDS.center + BOUNDS.scale
     assert np.all(a >= low - 1e-5) and np.all(a <= high + 1e-5)
     np.testing.assert_allclose(policy.sample(images[:1], commands[:1], seed=3), a[:1], atol=1e-5)
     # Sample i is keyed by its position: the second half of the batch alone is not the same draw...

@@ -104,30 +104,30 @@ def task(behaviour_data, tmp_path_factory):
 
 
 def test_pipeline_batches_hold_each_frame_with_its_command_window_and_chunk(task):
-    from cast_jax.tasks.atomic import model_batch
+    from cast_jax.tasks.atomic import AtomicBatch
 
     expected = expected_samples("train")
-    center, scale = np.asarray(task.action_bounds()["center"]), np.asarray(task.action_bounds()["scale"])
+    center, scale = task.normalization().center, task.normalization().scale
     pipeline = task.pipeline("train", 24, seed=0, metadata=True)
     for _, raw in zip(range(4), pipeline, strict=False):
-        batch = model_batch(raw, task.model_config)
-        assert batch["image"].shape == (24, 2, 32, 32, 3) and batch["image_mask"].shape == (24, 2)
+        batch = AtomicBatch.from_pipeline(raw, task.model_config)
+        assert batch.image.shape == (24, 2, 32, 32, 3) and batch.image_mask.shape == (24, 2)
         for i, (episode, frame) in enumerate(zip(raw["episode_id"], raw["frame_index"], strict=True)):
             command, chunk = expected[(episode.decode(), int(frame))]
-            assert batch["command_index"][i] == command == batch["command"][i]  # embedding ids = command indices
-            np.testing.assert_allclose(batch["actions"][i] * scale + center, chunk, atol=1e-5)
+            assert batch.command_index[i] == command == batch.command[i]  # embedding ids = command indices
+            np.testing.assert_allclose(batch.actions[i] * scale + center, chunk, atol=1e-5)
             # The window is frames t-1, t of the same episode; before the episode start it is masked.
-            assert abs(int(batch["image"][i, 1, 0, 0, 0]) - 3 * frame) <= 2
-            assert batch["image_mask"][i, 0] == (frame > 0)
+            assert abs(int(batch.image[i, 1, 0, 0, 0]) - 3 * frame) <= 2
+            assert batch.image_mask[i, 0] == (frame > 0)
             if frame > 0:
-                assert abs(int(batch["image"][i, 0, 0, 0, 0]) - 3 * (frame - 1)) <= 2
+                assert abs(int(batch.image[i, 0, 0, 0, 0]) - 3 * (frame - 1)) <= 2
 
 
 def test_action_bounds_are_the_training_samples_min_and_max(task):
     chunks = np.stack([c for _, c in expected_samples("train").values()]).reshape(-1, 2)
-    bounds = task.action_bounds()
-    np.testing.assert_allclose(np.asarray(bounds["center"]) - bounds["scale"], chunks.min(0), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(bounds["center"]) + bounds["scale"], chunks.max(0), atol=1e-5)
+    norm = task.normalization()
+    np.testing.assert_allclose(norm.center - norm.scale, chunks.min(0), atol=1e-5)
+    np.testing.assert_allclose(norm.center + norm.scale, chunks.max(0), atol=1e-5)
 
 
 def test_train_stream_is_label_balanced_and_resumes(task):
@@ -158,9 +158,9 @@ def test_bad_data_is_named(task, behaviour_data, tmp_path):
     from cast_jax.tasks.atomic import AtomicTask
 
     with pytest.raises(ConfigError, match="nowhere"):
-        AtomicTask(task_config(behaviour_data, tmp_path, name="nowhere")).action_bounds()
+        AtomicTask(task_config(behaviour_data, tmp_path, name="nowhere")).normalization()
     with pytest.raises(ConfigError, match=r"data\.name"):
-        AtomicTask(task_config(behaviour_data, tmp_path, name="")).action_bounds()
+        AtomicTask(task_config(behaviour_data, tmp_path, name="")).normalization()
     # A dataset without a single turn sample cannot train a balanced policy: the error names the source.
     from cast_jax.data import schema
 
@@ -169,7 +169,7 @@ def test_bad_data_is_named(task, behaviour_data, tmp_path):
                                        * 40, np.stack([moving, 0 * moving], -1), 0 * moving, (), SPACING)
     schema.write_episodes(tmp_path / "straight", "straight", {"train": [episode], "val": [episode]})
     with pytest.raises(ConfigError, match=r"straight/turn left.*no training frames"):
-        AtomicTask(task_config(str(tmp_path / "straight"), tmp_path, name="straight")).action_bounds()
+        AtomicTask(task_config(str(tmp_path / "straight"), tmp_path, name="straight")).normalization()
 
 
 def test_a_host_without_samples_of_a_command_fails_instead_of_waiting_forever(tmp_path):

@@ -12,7 +12,7 @@ from .conftest import tiny_model_config
 def test_train_resume_and_load(tmp_path, behaviour_data):
     import jax
 
-    from cast_jax.atomic_policy import AtomicPolicy
+    from cast_jax.policies import AtomicPolicy
     from cast_jax.train.loop import train
     from configs.atomic import get_config
 

@@ -24,14 +24,16 @@ def all_batches(pipeline: DataPipeline) -> list[dict]:
     return list(pipeline)
 
 
-def concat(batches: list[dict]) -> dict:
-    return {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
+def concat(batches: list) -> dict:
+    """Pipeline batches (frame dicts, or VLABatches) -> one dict of the concatenated fields."""
+    rows = [b if isinstance(b, dict) else {k: v for k, v in vars(b).items() if v is not None} for b in batches]
+    return {k: np.concatenate([b[k] for b in rows]) for k in rows[0]}
 
 
 def token_spec(spm_model_path: str, horizon: int = H, dim: int = 2) -> TokenizerSpec:
     layout = VocabLayout(base_size=512, num_action_tokens=64)
     action = BinActionTokenizer(64, horizon, dim, layout.first_action_id)
-    return TokenizerSpec(spm_model_path=spm_model_path, action=action, max_prefix_len=24)
+    return TokenizerSpec(spm_model=spm_model_path, action=action, max_prefix_len=24)
 
 
 def test_gnm_round_trip_alignment_and_targets(gnm_data, tmp_path, spm_model_path):
@@ -110,8 +112,8 @@ def test_two_branches_mixed_half_half_share_statistics(branch_data, tmp_path):
     frac = (ids == 1).mean()
     assert abs(frac - 0.5) < 4 * np.sqrt(0.25 / n)  # 4 sigma
     # Both branches are normalized with the one shared set of statistics.
-    c0, s0 = p.normalization(0)
-    c1, s1 = p.normalization(1)
+    c0, s0 = p.normalization(0).center, p.normalization(0).scale
+    c1, s1 = p.normalization(1).center, p.normalization(1).scale
     np.testing.assert_array_equal(c0, c1)
     np.testing.assert_array_equal(s0, s1)
     np.testing.assert_allclose(c0, (stats.p01 + stats.p99) / 2, rtol=1e-6)
@@ -211,7 +213,7 @@ def test_bridge_standardize(tmp_path, spm_model_path):
     cfg = pipeline_config([src], tmp_path, trajectory=TrajectoryConfig(horizon=4), normalization=Normalization.NORMAL)
     p = DataPipeline(cfg, tokenizer=token_spec(spm_model_path, horizon=4, dim=7), train=False, metadata=True)
     stats = p.statistics["bridge_dataset"]
-    center, scale = p.normalization(0)
+    center, scale = p.normalization(0).center, p.normalization(0).scale
     assert center[6] == 0 and scale[6] == 1  # the gripper is never normalized
     batch = concat(all_batches(p))
     for i in range(len(batch["image"])):

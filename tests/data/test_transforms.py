@@ -132,21 +132,21 @@ def test_statistics_are_exact_below_the_reservoir():
     np.testing.assert_allclose(st_.p99, np.quantile(flat, 0.99, axis=0))
     np.testing.assert_array_equal(st_.min, flat.min(0))
     assert st_.count == mask.sum() and st_.frames_per_source == {"a": 120, "b": 180}
-    center, scale = statistics.affine_params(st_, Normalization.BOUNDS)
+    norm = st_.normalization(Normalization.BOUNDS)
+    center, scale = norm.center, norm.scale
     clipped = (np.abs((flat - center) / scale) > 1).mean(0)
     np.testing.assert_allclose(st_.clip_fraction["bounds"], clipped)
     # Dimension 2 is constant: it is centred, never divided by ~0.
     assert statistics.degenerate_dims(st_, Normalization.NORMAL).tolist() == [False, False, True]
     assert scale[2] == 1.0
-    np.testing.assert_allclose(statistics.normalize(flat, center, scale)[:, 2], 0, atol=1e-12)
+    np.testing.assert_allclose(norm.normalize(flat)[:, 2], 0, atol=1e-12)
 
 
 def test_minmax_normalization_maps_the_extremes_onto_the_unit_box_and_clips_nothing():
     rng = np.random.default_rng(3)
     values = rng.standard_t(2, (400, 4, 2)) * [1.0, 3.0] + [0.5, 0.0]  # heavy tails: BOUNDS clips some
     st_ = statistics.compute_statistics(_chunks(values, np.ones((400, 4), bool), 100), dim=2, source_labels=["a", "b"])
-    center, scale = statistics.affine_params(st_, Normalization.MINMAX)
-    x = statistics.normalize(values.reshape(-1, 2), center, scale)
+    x = st_.normalization(Normalization.MINMAX).normalize(values.reshape(-1, 2))
     np.testing.assert_allclose(x.min(0), -1.0, atol=1e-6)
     np.testing.assert_allclose(x.max(0), 1.0, atol=1e-6)
     assert (st_.clip_fraction["minmax"] == 0).all() and (st_.clip_fraction["bounds"] > 0).all()
@@ -169,11 +169,10 @@ def test_unnormalized_dims_and_round_trip():
     rng = np.random.default_rng(2)
     values = rng.normal(3, 2, (50, 2, 3))
     st_ = statistics.compute_statistics(_chunks(values, np.ones((50, 2), bool), 10), dim=3, source_labels=["a", "b"])
-    center, scale = statistics.affine_params(st_, Normalization.NORMAL, unnormalized_dims=[2])
-    assert center[2] == 0 and scale[2] == 1
+    norm = st_.normalization(Normalization.NORMAL, unnormalized_dims=[2])
+    assert norm.center[2] == 0 and norm.scale[2] == 1
     x = values.reshape(-1, 3)
-    np.testing.assert_allclose(statistics.unnormalize(statistics.normalize(x, center, scale), center, scale), x,
-                               atol=1e-5)
+    np.testing.assert_allclose(norm.unnormalize(norm.normalize(x)), x, atol=1e-5)
     back = statistics.ActionStatistics.from_json(st_.to_json())
     np.testing.assert_array_equal(back.p99, st_.p99)
 
@@ -212,29 +211,29 @@ def test_model_inputs_layout_and_loss_mask(encoder):
     action_mask = np.array([[True, True, False], [True, True, True]])
     out = make_model_inputs(images, ["move along the wall", b"turn left"], actions, encoder=encoder,
                             action_mask=action_mask, dataset_id=np.array([0, 1]), branch_id=np.array([1, 0]))
-    assert out["tokens"].shape == (2, 16 + 7) and out["tokens"].dtype == np.int32
+    assert out.tokens.shape == (2, 16 + 7) and out.tokens.dtype == np.int32
     for i in range(2):
         prompt = encoder(["move along the wall", "turn left"][i])
         p = len(prompt) + 2
-        np.testing.assert_array_equal(out["tokens"][i, :p], [2, *prompt, encoder.text.newline_id])
-        np.testing.assert_array_equal(out["tokens"][i, p : p + 6], encoder.spec.action.encode(actions[i]))
-        assert out["tokens"][i, p + 6] == 1  # EOS
-        np.testing.assert_array_equal(out["mask_ar"][i], (np.arange(23) >= p) & (np.arange(23) < p + 7))
+        np.testing.assert_array_equal(out.tokens[i, :p], [2, *prompt, encoder.text.newline_id])
+        np.testing.assert_array_equal(out.tokens[i, p : p + 6], encoder.spec.action.encode(actions[i]))
+        assert out.tokens[i, p + 6] == 1  # EOS
+        np.testing.assert_array_equal(out.mask_ar[i], (np.arange(23) >= p) & (np.arange(23) < p + 7))
         want_loss = np.zeros(23, bool)
         want_loss[p : p + 6] = np.repeat(action_mask[i], 2)
         want_loss[p + 6] = True
-        np.testing.assert_array_equal(out["loss_mask"][i], want_loss)
-        assert out["input_mask"][i].sum() == p + 7
-    assert out["dataset_id"].dtype == np.int32 and out["branch_id"].tolist() == [1, 0]
+        np.testing.assert_array_equal(out.loss_mask[i], want_loss)
+        assert out.input_mask[i].sum() == p + 7
+    assert out.dataset_id.dtype == np.int32 and out.branch_id.tolist() == [1, 0]
 
 
 def test_serving_lays_out_only_the_prefix(encoder):
     out = make_model_inputs(np.zeros((1, 8, 8, 3), np.uint8), ["go"], None, encoder=encoder)
-    assert out["tokens"].shape == (1, 16) and not out["mask_ar"].any() and "actions" not in out
+    assert out.tokens.shape == (1, 16) and not out.mask_ar.any() and out.actions is None
     train = make_model_inputs(np.zeros((1, 8, 8, 3), np.uint8), ["go"], np.zeros((1, 3, 2), np.float32),
                               encoder=encoder)
-    np.testing.assert_array_equal(out["tokens"][0], train["tokens"][0, :16] * train["input_mask"][0, :16]
-                                  * ~train["mask_ar"][0, :16])
+    np.testing.assert_array_equal(out.tokens[0], train.tokens[0, :16] * train.input_mask[0, :16]
+                                  * ~train.mask_ar[0, :16])
 
 
 def test_model_inputs_reject_bad_shapes(encoder):

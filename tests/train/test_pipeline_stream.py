@@ -31,10 +31,10 @@ def _take(stream, n):
 def test_batches_have_the_model_layout(demo_config):
     task = build_task(demo_config)
     batch = _take(task.train_stream(0, 1), 1)[0]
-    assert batch["image"].shape == (4, 56, 56, 3) and batch["image"].dtype == np.uint8
-    assert batch["tokens"].shape == batch["loss_mask"].shape == (4, demo_config.max_prefix_len + 17)
-    assert batch["actions"].shape == (4, 8, 2) and set(np.unique(batch["branch_id"])) <= {0, 1}
-    assert [d["name"] for d in task.metadata()["datasets"]] == ["sim_cast/hindsight", "sim_cast/counterfactual"]
+    assert batch.image.shape == (4, 56, 56, 3) and batch.image.dtype == np.uint8
+    assert batch.tokens.shape == batch.loss_mask.shape == (4, demo_config.max_prefix_len + 17)
+    assert batch.actions.shape == (4, 8, 2) and set(np.unique(batch.branch_id)) <= {0, 1}
+    assert list(task.metadata()["action_normalization"]) == ["sim_cast/hindsight", "sim_cast/counterfactual"]
 
 
 def test_saved_position_continues_the_stream(demo_config):

@@ -1,13 +1,16 @@
-"""A trained tiny run used later: policy.load, the synthetic-world evaluator's hook, and the HF export."""
+"""A trained tiny run used later: policies.load, the synthetic-world evaluator's hook, and the HF export."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import ml_collections
 import numpy as np
 import pytest
 
-from cast_jax import policy as policy_lib
+from cast_jax import policies
+from cast_jax.policies.checkpoint import RunNotFoundError, open_run
 from cast_jax.tasks import synthetic
 from tests.models.conftest import context_dependent
 
@@ -21,7 +24,7 @@ def _images() -> list[np.ndarray]:
 
 @pytest.fixture(scope="module")
 def policy(reference_run):
-    return policy_lib.load(reference_run)
+    return policies.load(reference_run)
 
 
 def test_act_returns_the_unnormalized_chunk(policy):
@@ -30,16 +33,31 @@ def test_act_returns_the_unnormalized_chunk(policy):
         assert chunk.shape == (8, 2) and chunk.dtype == np.float32 and np.isfinite(chunk).all()
     # The synthetic datasets' normalization is the identity: the chunk is the decoded bin centres.
     tokens = policy.act_tokens(_images()[0], "turn left")
-    expected, valid = policy.task.action_tokenizer.decode(tokens)
+    expected, valid = policy.action_tokenizer.decode(tokens)
     assert valid.all()
     np.testing.assert_allclose(policy.act(_images()[0], "turn left"), expected)
 
 
 def test_load_picks_a_step_and_rejects_missing_ones(reference_run):
-    assert policy_lib.load_checkpoint(reference_run).step == 30
-    assert policy_lib.load_checkpoint(reference_run, step=20).step == 20
+    assert open_run(reference_run).step == 30
+    assert open_run(reference_run, step=20).step == 20
     with pytest.raises(FileNotFoundError, match=r"no checkpoint for step 7; available: \[10, 20, 25, 30\]"):
-        policy_lib.load_checkpoint(reference_run, step=7)
+        open_run(reference_run, step=7)
+    with pytest.raises(RunNotFoundError, match="no complete checkpoint"):
+        policies.load(reference_run.parent / "never_trained")
+
+
+def test_inference_restores_parameters_only(reference_run, policy):
+    """The restored tree is exactly the parameter tree: no optimizer moments, no step, no EMA copy."""
+    import jax
+
+    run = open_run(reference_run)
+    abstract = policies.VLAPolicy.abstract_params(run.metadata)
+    restored = run.restore_params(abstract)
+    assert jax.tree.structure(restored) == jax.tree.structure(abstract)
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(restored)]
+    assert not any(k in p for p in paths for k in ("opt_state", "mu", "nu", "count", "ema", "step"))
+    assert set(restored) == {"img", "llm"}
 
 
 def test_evaluator_loads_a_workdir(reference_run, policy):
@@ -53,23 +71,26 @@ def test_evaluator_loads_a_workdir(reference_run, policy):
 @pytest.mark.parametrize("instruction", INSTRUCTIONS)
 def test_prompts_use_the_training_layout(policy, instruction):
     assert instruction in synthetic.INSTRUCTIONS
-    prompt = policy.task.encode_prompt(instruction)
-    assert prompt["input_mask"].sum() == len(policy.task.text_tokenizer.encode(instruction)) + 2
+    prompt = policy.inputs(_images()[0][None], [instruction])
+    assert prompt.input_mask.sum() == len(policy.encoder.text.encode(instruction)) + 2
 
 
-def test_greedy_decoding_sees_what_training_sees(policy):
+def test_greedy_decoding_sees_what_training_sees(reference_run, policy):
     """Train/serve consistency of the prompt layout: with its own greedy chunk teacher-forced into the training
     layout, the training forward's argmax over the action tokens, at every suffix position, is the decoded token.
     (The 30-step run emits one bin everywhere, hence `context_dependent`.)"""
-    task, params = policy.task, context_dependent(policy.params)
+    from cast_jax.tasks.base import build_task
+
+    run = open_run(reference_run)
+    task, params = build_task(ml_collections.ConfigDict(run.config), run.metadata), context_dependent(policy.params)
     batch = next(iter(task.eval_stream(0, 1)))
-    decoded = np.asarray(task._generate(params, batch["image"], task.prompt_only(batch)))  # [B, H*D]
-    start = np.argmax(batch["loss_mask"], axis=1)
+    decoded = np.asarray(task._generate(params, task.prompt_only(batch)))  # [B, H*D]
+    start = np.argmax(batch.loss_mask, axis=1)
     columns = start[:, None] + np.arange(decoded.shape[1])[None]
-    tokens = batch["tokens"].copy()
+    tokens = batch.tokens.copy()
     np.put_along_axis(tokens, columns, decoded, axis=1)
-    logits, _, _ = task._suffix_logits(params, {**batch, "tokens": tokens})
-    allowed = task.action_logits_mask()
+    logits, _, _ = task._suffix_logits(params, dataclasses.replace(batch, tokens=tokens))
+    allowed = task.action_tokenizer.logits_mask(task.model_config.vocab_size)
     forced = np.argmax(np.where(allowed, np.asarray(logits[:, :-1]), -np.inf), axis=-1)
     assert len(np.unique(decoded)) > 3  # a constant output would make the comparison weak
     np.testing.assert_array_equal(forced, decoded)
@@ -83,25 +104,24 @@ def test_hf_export_greedy_decoding_matches_act(reference_run, policy, tmp_path):
 
     out = export(str(reference_run), str(tmp_path / "hf"))
     stats = json.loads((out / "dataset_statistics.json").read_text())
-    assert [d["name"] for d in stats["datasets"]] == list(policy.task.norm.names)
+    assert list(stats["action_normalization"]) == list(policy.normalizations)
     assert json.loads((out / "action_tokenizer.json").read_text())["num_bins"] == 32
     model = transformers.PaliGemmaForConditionalGeneration.from_pretrained(out).eval()
-    task = policy.task
-    num_patches = task.model_config.vision.num_patches
-    first, bins = task.action_tokenizer.first_token_id, task.action_tokenizer.num_bins
-    suppress = [i for i in range(task.model_config.vocab_size) if not first <= i < first + bins]
+    num_patches = policy.model_config.vision.num_patches
+    first, bins = policy.action_tokenizer.first_token_id, policy.action_tokenizer.num_bins
+    suppress = [i for i in range(policy.model_config.vocab_size) if not first <= i < first + bins]
     for image in _images():
         for instruction in INSTRUCTIONS:
-            prompt = task.encode_prompt(instruction)
-            ids = prompt["tokens"][prompt["input_mask"]]
-            input_ids = torch.tensor([[task.model_config.vocab.image_token_id] * num_patches + ids.tolist()])
+            prompt = policy.inputs(image[None], [instruction])
+            ids = prompt.tokens[0][prompt.input_mask[0]]
+            input_ids = torch.tensor([[policy.model_config.vocab.image_token_id] * num_patches + ids.tolist()])
             pixels = policy.preprocess_image(image).astype(np.float32) / 127.5 - 1.0
             with torch.no_grad():
                 generated = model.generate(
                     input_ids=input_ids, attention_mask=torch.ones_like(input_ids),
                     token_type_ids=torch.zeros_like(input_ids),
                     pixel_values=torch.tensor(pixels).permute(2, 0, 1)[None],
-                    max_new_tokens=task.action_tokenizer.num_tokens, do_sample=False, suppress_tokens=suppress)
+                    max_new_tokens=policy.action_tokenizer.num_tokens, do_sample=False, suppress_tokens=suppress)
             hf_tokens = generated[0, input_ids.shape[1]:].numpy()
             np.testing.assert_array_equal(hf_tokens, policy.act_tokens(image, instruction))
 

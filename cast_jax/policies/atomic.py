@@ -1,6 +1,6 @@
 """The trained atomic policy as counterfactual generation uses it.
 
-    policy = AtomicPolicy.load(workdir)                     # the EMA weights of the latest checkpoint
+    policy = AtomicPolicy.load(workdir)                     # the run's inference weights (EMA when it kept one)
     chunks = policy.sample(images, ["turn left", "stop"], seed=0)   # [B, H, 2] per-step deltas
     poses = chunk_to_poses(chunks[0], pose_at_branch, waypoint_spacing)  # [H+1, 3] world frame
 
@@ -19,8 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cast_jax.data.normalization import ActionNormalization, maps_from_json
 from cast_jax.models import atomic as model_lib
 from cast_jax.models import diffusion
+from cast_jax.policies import checkpoint
+
+KIND = "atomic"  # the "policy" entry of an atomic-policy run's metadata
 
 
 def chunk_to_poses(chunk: np.ndarray, pose: np.ndarray, waypoint_spacing: float) -> np.ndarray:
@@ -48,41 +52,36 @@ def chunk_to_poses(chunk: np.ndarray, pose: np.ndarray, waypoint_spacing: float)
 class AtomicPolicy:
     """Trained parameters + the configuration they were trained with; `sample` is jitted per batch shape."""
 
-    def __init__(self, config: model_lib.AtomicModelConfig, params: Any, action_bounds: dict[str, Sequence[float]],
-                 *, method: str = "ddpm", ddim_steps: int = 5):
+    def __init__(self, config: model_lib.AtomicModelConfig, params: Any, normalization: ActionNormalization,
+                 *, method: str = "ddpm", ddim_steps: int = 5, eta: float = 0.0):
         self.config = config
         self.params = params
-        self.center = np.asarray(action_bounds["center"], np.float32)
-        self.scale = np.asarray(action_bounds["scale"], np.float32)
+        self.normalization = normalization
         schedule = diffusion.squared_cosine_schedule(config.diffusion_steps)
-        if method == "ddpm":
-            self.timesteps, self.eta = diffusion.ddpm_timesteps(schedule)
-        elif method == "ddim":
-            self.timesteps, self.eta = diffusion.ddim_timesteps(schedule, ddim_steps)
-        else:
-            raise ValueError(f"method must be 'ddpm' or 'ddim', got {method!r}")
+        self.timesteps, self.eta = diffusion.sampler_timesteps(schedule, method, ddim_steps, eta)
         self._sample = jax.jit(self._normalized_chunks)
+
+    @staticmethod
+    def abstract_params(metadata: dict[str, Any]) -> Any:
+        config = model_lib.AtomicModelConfig.from_dict(metadata["model"])
+        return jax.eval_shape(lambda key: model_lib.init_params(config, key), jax.random.PRNGKey(0))
+
+    @classmethod
+    def from_metadata(cls, metadata: dict[str, Any], params: Any, **kwargs) -> AtomicPolicy:
+        """`metadata`: what `AtomicTask.metadata()` stored; kwargs: the sampler (method, ddim_steps, eta)."""
+        (normalization,) = maps_from_json(metadata["action_normalization"]).values()
+        return cls(model_lib.AtomicModelConfig.from_dict(metadata["model"]), params, normalization, **kwargs)
 
     @classmethod
     def load(cls, workdir: str, step: int | None = None, **kwargs) -> AtomicPolicy:
-        """The EMA parameters (the raw ones if the run kept no EMA) of checkpoint `step` (default: latest)."""
-        import orbax.checkpoint as ocp
-
-        from cast_jax.train import checkpoints
-
-        manager = ocp.CheckpointManager(checkpoints.checkpoint_dir(workdir))
-        step = manager.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"{workdir}: no checkpoint (train with --config=atomic first)")
-        meta = checkpoints.restore_meta(manager, step)
-        task = meta["task"]
-        if "action_bounds" not in task:
-            raise ValueError(f"{workdir}: checkpoint {step} is not an atomic-policy run")
-        state = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
-        params = state["ema"] if state.get("ema") is not None else state["params"]
-        manager.close()
-        return cls(model_lib.AtomicModelConfig.from_dict(task["model"]), jax.device_put(params),
-                   task["action_bounds"], **kwargs)
+        """The inference parameters (`checkpoint.inference_params_key`) of checkpoint `step` (default: latest)."""
+        run = checkpoint.open_run(workdir, step)
+        if run.metadata.get("policy") != KIND:
+            raise checkpoint.RunNotFoundError(
+                f"{workdir}: checkpoint {run.step} is not an atomic-policy run (it trained {run.config['task']}); "
+                "train one with --config=atomic")
+        params = run.restore_params(cls.abstract_params(run.metadata))
+        return cls.from_metadata(run.metadata, params, **kwargs)
 
     def _normalized_chunks(self, params: Any, images: jax.Array, command: jax.Array, keys: jax.Array,
                            image_mask: jax.Array) -> jax.Array:
@@ -111,7 +110,7 @@ class AtomicPolicy:
                              f"True, got shape {list(image_mask.shape)}")
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.arange(images.shape[0]))
         normalized = np.asarray(self._sample(self.params, images, command, keys, image_mask))
-        return normalized * self.scale + self.center
+        return self.normalization.unnormalize(normalized)
 
     def act(self, image: np.ndarray, instruction: str, seed: int = 0) -> np.ndarray:
         """One observation -> one chunk [H, 2]: image uint8 [context, h, w, 3] ([h, w, 3] when context is 1)."""

@@ -1,0 +1,90 @@
+"""The trained PaliGemma VLA as a robot (or the benchmark) uses it: ``policy.act(image, instruction)``.
+
+Everything comes from the checkpoint's metadata (`VLATask.metadata()`): the model config, the tokenizer spec
+with the sentencepiece model embedded, the per-dataset action normalization. Images and text go through the
+training preprocessing: the input pipeline's resize op and `cast_jax.data.batches.make_model_inputs`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cast_jax.data.batches import PromptEncoder, TokenizerSpec, VLABatch, make_model_inputs
+from cast_jax.data.normalization import maps_from_json
+from cast_jax.models import decode
+from cast_jax.models.paligemma import PaliGemma, PaliGemmaConfig
+from cast_jax.models.paligemma import init_params as init_paligemma
+from cast_jax.tokenizers.action import BinActionTokenizer
+
+KIND = "vla"  # the "policy" entry of a VLA run's metadata
+
+
+def greedy_action_tokens(model: PaliGemma, params: Any, batch: VLABatch, action: BinActionTokenizer) -> jax.Array:
+    """The greedy chunk int32 [B, H*D], decoding constrained to the action bins, from a prompt-only batch."""
+    return decode.generate(model, params, batch.image, batch.tokens, batch.input_mask, batch.mask_ar,
+                           max_new_tokens=action.num_tokens,
+                           logits_mask=jnp.asarray(action.logits_mask(model.config.vocab_size)))
+
+
+class VLAPolicy:
+    """`act(image, instruction)` -> the un-normalized chunk [H, D] (waypoint-spacing units for navigation)."""
+
+    def __init__(self, metadata: dict[str, Any], params: Any, dataset: str | None = None):
+        self.model_config = PaliGemmaConfig.from_dict(metadata["model"])
+        self.model = PaliGemma(self.model_config)
+        self.tokenizer = TokenizerSpec.from_metadata(metadata["tokenizer"])
+        self.encoder = PromptEncoder(self.tokenizer)
+        self.normalizations = maps_from_json(metadata["action_normalization"])
+        self.params = params
+        names = list(self.normalizations)
+        if dataset is None and len(names) > 1:
+            dataset = names[0]  # the first training dataset, unless the caller says which robot this is
+        if dataset is not None and dataset not in self.normalizations:
+            raise ValueError(f"unknown dataset {dataset!r}; this model knows {names}")
+        self.normalization = self.normalizations[dataset or names[0]]
+        self._generate = jax.jit(lambda p, b: greedy_action_tokens(self.model, p, b, self.tokenizer.action))
+
+    @staticmethod
+    def abstract_params(metadata: dict[str, Any]) -> Any:
+        config = PaliGemmaConfig.from_dict(metadata["model"])
+        return jax.eval_shape(lambda key: init_paligemma(config, key), jax.random.PRNGKey(0))
+
+    @classmethod
+    def from_metadata(cls, metadata: dict[str, Any], params: Any, **kwargs) -> VLAPolicy:
+        return cls(metadata, params, **kwargs)
+
+    @property
+    def action_tokenizer(self) -> BinActionTokenizer:
+        return self.tokenizer.action
+
+    def preprocess_image(self, image: np.ndarray) -> np.ndarray:
+        """uint8 [H, W, 3] -> uint8 [S, S, 3] at the model's resolution, resized by the input pipeline's own
+        decode/resize op (losslessly encoded first), so serving sees what training saw."""
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+            raise ValueError(f"expected a uint8 [H, W, 3] image, got {image.dtype} {image.shape}")
+        size = self.model_config.vision.image_size
+        if image.shape[:2] == (size, size):
+            return image
+        import tensorflow as tf
+
+        from cast_jax.data.frames import decode_resize
+
+        return decode_resize(tf.io.encode_png(image), tf.constant(True), (size, size)).numpy()
+
+    def inputs(self, images: np.ndarray, instructions: list[str]) -> VLABatch:
+        """uint8 [B, H, W, 3] + B instructions -> the prompt-only model batch (the training layout's prefix)."""
+        images = np.stack([self.preprocess_image(im) for im in images])
+        return make_model_inputs(images, instructions, None, encoder=self.encoder)
+
+    def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        """The greedy action tokens int32 [H*D] (what `act` decodes)."""
+        return np.asarray(self._generate(self.params, self.inputs(np.asarray(image)[None], [instruction])))[0]
+
+    def act(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        normalized, _ = self.action_tokenizer.decode(self.act_tokens(image, instruction))
+        return self.normalization.unnormalize(normalized).astype(np.float32)
