@@ -1,0 +1,89 @@
+"""Backend wrappers for cross-cutting concerns: answer validation and a spending guard.
+
+Wrappers are backends themselves and keep the inner backend's `name` (they do not change answers),
+so they stack: `CachedBackend(BudgetBackend(ValidatingBackend(network_backend), max_requests=...), store)`
+validates every fresh answer (where a retry wrapper can see the failure) and charges only cache misses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from cast_jax.augment.vlm.base import AnswerError, VLMBackend, VLMRequest, VLMResponse, check_responses
+from cast_jax.augment.vlm.schema import SchemaViolation, validate
+from cast_jax.errors import InputError
+
+
+class BudgetExceeded(InputError, RuntimeError):
+    """A batch would go past the request or cost limit set for this run; nothing of it was sent."""
+
+
+def validate_response(request: VLMRequest, response: VLMResponse) -> None:
+    """Raise AnswerError unless `response` answers `request` and fits its schema."""
+    if response.request_id != request.id:
+        raise AnswerError(request.id, request.stage, response.backend, "$",
+                          f"an answer for another request ({response.request_id})")
+    try:
+        validate(response.answer, request.schema)
+    except SchemaViolation as e:
+        raise AnswerError(request.id, request.stage, response.backend, e.path, e.problem) from None
+
+
+class ValidatingBackend:
+    """Checks every answer of `backend` against its request's schema (AnswerError) and id (BackendError)."""
+
+    def __init__(self, backend: VLMBackend) -> None:
+        self.backend = backend
+
+    @property
+    def name(self) -> str:
+        return self.backend.name
+
+    def answer(self, requests: Sequence[VLMRequest]) -> list[VLMResponse]:
+        responses = self.backend.answer(requests)
+        check_responses(requests, responses, self.name)
+        for request, response in zip(requests, responses, strict=True):
+            validate_response(request, response)
+        return responses
+
+
+class BudgetBackend:
+    """Refuses, before sending, any batch that would pass `max_requests` or follow spending `max_cost_usd`.
+
+    Costs are known only after an answer (`VLMResponse.cost_usd`; None counts as unknown, see
+    `unpriced`), so the cost limit stops the first batch sent after the spend reached it.
+    """
+
+    def __init__(self, backend: VLMBackend, max_requests: int | None = None,
+                 max_cost_usd: float | None = None) -> None:
+        if max_requests is not None and max_requests < 0:
+            raise ValueError(f"max_requests must be >= 0, got {max_requests}")
+        if max_cost_usd is not None and max_cost_usd < 0:
+            raise ValueError(f"max_cost_usd must be >= 0, got {max_cost_usd}")
+        self.backend, self.max_requests, self.max_cost_usd = backend, max_requests, max_cost_usd
+        self.requests_sent = 0
+        self.cost_usd = 0.0
+        self.unpriced = 0  # answers without a cost
+
+    @property
+    def name(self) -> str:
+        return self.backend.name
+
+    def answer(self, requests: Sequence[VLMRequest]) -> list[VLMResponse]:
+        if self.max_requests is not None and self.requests_sent + len(requests) > self.max_requests:
+            raise BudgetExceeded(
+                f"{self.name}: sending {len(requests)} more requests would pass the limit of "
+                f"{self.max_requests} ({self.requests_sent} sent)"
+            )
+        if self.max_cost_usd is not None and self.cost_usd >= self.max_cost_usd:
+            raise BudgetExceeded(
+                f"{self.name}: spent ${self.cost_usd:.2f} of the ${self.max_cost_usd:.2f} limit"
+            )
+        responses = self.backend.answer(requests)
+        self.requests_sent += len(requests)
+        for response in responses:
+            if response.cost_usd is None:
+                self.unpriced += 1
+            else:
+                self.cost_usd += response.cost_usd
+        return responses
