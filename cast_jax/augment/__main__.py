@@ -1,0 +1,34 @@
+"""``python -m cast_jax.augment --config=augment[:VARIANT] --config.src=ROOT --config.out=DIR
+--config.atomic_policy=WORKDIR [--config.a.b=value ...]``: unlabeled trajectories -> a CAST RLDS dataset.
+
+Stages and resumption: cast_jax.augment.pipeline. Prints one summary line per stage and the VLM counters.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from cast_jax import cli
+from cast_jax.train.config_loading import config_from_args, split_config_args
+
+
+def main(argv: list[str]) -> int:
+    from cast_jax.augment import pipeline
+
+    spec, overrides, rest = split_config_args(argv)
+    if rest:
+        raise cli.UsageError(f"unknown arguments {rest}; expected --config=augment[:VARIANT] and --config.a.b=value")
+    config = config_from_args(spec or "augment", overrides)
+    summary = pipeline.run(config)
+    for stage, counts in summary["stages"].items():
+        print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    print("episodes: " + ", ".join(f"{k} {v}" for k, v in summary["episodes"].items()))
+    vlm = summary["vlm"]
+    print(f"vlm: {vlm['requests_sent']} requests sent in {vlm['calls']} calls, {vlm['cache_hits']} answered "
+          f"from the store; rows written: {sum(summary['rows_written'].values())}")
+    print(f"dataset: {config.out}/tfds/{config.name}; report: {config.out}/report.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli.run(main))
