@@ -215,3 +215,42 @@ def test_row_log_ignores_a_torn_last_line(tmp_path: Path) -> None:
     (tmp_path / "bad.jsonl").write_bytes(b'not json\n{"key": "a"}\n')
     with pytest.raises(RowLogError, match="bad row at byte 0"):
         RowLog(tmp_path / "bad.jsonl")
+
+
+@pytest.mark.slow
+def test_killed_during_a_stage_resumes_to_the_same_bytes(src: Path, atomic_run: str, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    whole = tmp_path / "whole"
+    assert _run(_args(src, whole, atomic_run), capsys)[0] == 0
+    total = len(_rows(whole, "actions"))
+    assert total >= 4
+
+    out = tmp_path / "killed"
+    repo = Path(__file__).resolve().parents[2]
+    process = subprocess.Popen([sys.executable, "-m", "cast_jax.augment", *_args(src, out, atomic_run)], cwd=repo,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    actions = out / "rows" / "actions.jsonl"
+    deadline = time.monotonic() + 120
+    while process.poll() is None and time.monotonic() < deadline:
+        if actions.exists() and actions.read_bytes().count(b"\n") >= 2:
+            os.kill(process.pid, signal.SIGKILL)
+            break
+        time.sleep(0.05)
+    process.wait()
+    assert process.returncode == -signal.SIGKILL, "the run ended before the actions stage could be interrupted"
+    from cast_jax.augment.rows import RowLog
+
+    done = {row["key"] for row in RowLog(actions).rows()}  # as the rerun reads it: a torn last line dropped
+    assert 2 <= len(done) < total
+
+    code, stdout, err = _run(_args(src, out, atomic_run), capsys)
+    assert code == 0, err
+    assert "vlm: 0 requests sent" in stdout  # every VLM stage had finished; its answers were stored
+    assert re.search(rf"rows written: {total - len(done)}$", stdout, re.M)  # no finished row was redone
+    assert _digest(out) == _digest(whole)
