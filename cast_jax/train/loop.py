@@ -13,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cast_jax.errors import ConfigError
-from cast_jax.policies.checkpoint import inference_params_key
+from cast_jax.policies.checkpoint import inference_params_key, restore_meta
 from cast_jax.tasks.base import Batch, Task, build_task
 from cast_jax.train import checkpoints
 from cast_jax.train import mesh as mesh_lib
@@ -118,7 +118,7 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
     latest = manager.latest_step()
     metadata, meta = None, None
     if latest is not None:
-        meta = checkpoints.restore_meta(manager, latest)
+        meta = restore_meta(manager, latest)
         checkpoints.check_compatible(meta["config"], config, config.workdir)
         metadata = meta["task"]
         if len(meta["data_state"]) != jax.process_count():

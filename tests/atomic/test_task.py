@@ -135,23 +135,23 @@ def test_train_stream_is_label_balanced_and_resumes(task):
     assert counts.max() >= 3 * counts.min() > 0  # the data itself is far from balanced
     stream = task.train_stream(0, 1)
     batches = [b for _, b in zip(range(30), stream, strict=False)]
-    shares = np.bincount(np.concatenate([b["command_index"] for b in batches]), minlength=6) / (30 * 24)
+    shares = np.bincount(np.concatenate([b.command_index for b in batches]), minlength=6) / (30 * 24)
     assert np.all(np.abs(shares - 1 / 6) < 0.06), shares  # 720 draws: 4 standard deviations
     state = stream.get_state()
     after = [b for _, b in zip(range(2), stream, strict=False)]
     resumed = task.train_stream(0, 1)
     resumed.set_state(state)
     for a, b in zip(after, resumed, strict=False):
-        np.testing.assert_array_equal(a["command_index"], b["command_index"])
-        np.testing.assert_array_equal(a["image"], b["image"])
+        np.testing.assert_array_equal(a.command_index, b.command_index)
+        np.testing.assert_array_equal(a.image, b.image)
 
 
 def test_eval_stream_is_a_fixed_round_robin_over_the_commands(task):
     first = [b for _, b in zip(range(2), task.eval_stream(0, 1), strict=False)]
     again = [b for _, b in zip(range(2), task.eval_stream(0, 1), strict=False)]
     for a, b in zip(first, again, strict=True):
-        np.testing.assert_array_equal(a["image"], b["image"])
-    np.testing.assert_array_equal(first[0]["command_index"], np.tile(np.arange(6), 2))
+        np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(first[0].command_index, np.tile(np.arange(6), 2))
 
 
 def test_bad_data_is_named(task, behaviour_data, tmp_path):

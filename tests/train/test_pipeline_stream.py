@@ -49,6 +49,7 @@ def test_saved_position_continues_the_stream(demo_config):
     resumed = build_task(demo_config, task.metadata()).train_stream(0, 1)
     resumed.set_state(state)
     for want, got in zip(expected, _take(resumed, 2), strict=True):
+        want, got = vars(want), vars(got)
         assert want.keys() == got.keys()
         for k in want:
             np.testing.assert_array_equal(want[k], got[k], err_msg=k)

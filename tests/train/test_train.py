@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from cast_jax.errors import ConfigError
+from cast_jax.policies.checkpoint import restore_meta
 from cast_jax.train import checkpoints, loop, metrics
 from cast_jax.train.config_loading import config_from_args
 
@@ -47,12 +48,13 @@ def test_metrics_file(reference_run):
 def test_checkpoint_carries_config_statistics_tokenizer_and_stream(reference_run, session_dirs):
     manager = checkpoints.make_manager(str(reference_run), tiny_config(reference_run, session_dirs["cache"]).checkpoint)
     assert manager.all_steps() == [10, 20, 25, 30]  # the last 3, plus every 10th
-    meta = checkpoints.restore_meta(manager, 30)
+    meta = restore_meta(manager, 30)
     manager.close()
     assert meta["step"] == 30 and meta["config"]["num_steps"] == REFERENCE_STEPS
     assert meta["data_state"] == [{"index": 30}]
     task = meta["task"]
-    assert task["action_tokenizer"]["num_bins"] == 32 and task["datasets"][0]["name"]
+    assert task["tokenizer"]["action"]["num_bins"] == 32 and next(iter(task["action_normalization"]))
+    assert task["policy"] == "vla" and task["metres_per_unit"] == 1.0
     assert task["tokenizer"]["model_b64"] and task["model"]["text"]["width"] == 32
     json.dumps(meta)
 
