@@ -18,22 +18,11 @@ from pathlib import Path
 from cast_jax import cli
 from cast_jax.errors import InputError
 from cast_jax.policies import vla as vla_policy
-from cast_jax.policies.checkpoint import checkpoint_dir, open_run
+from cast_jax.policies.checkpoint import open_run
 
 
 class ExportError(InputError, ValueError):
     """A workdir that cannot be exported (no checkpoint, not a VLA run) or a --push_to_hub that cannot run."""
-
-
-def check_has_checkpoint(workdir: str) -> None:
-    """Raises ExportError, saying how to make one, if `workdir` was never trained into (no saved step at all).
-
-    A run whose saved steps are all incomplete gets past this; loading it then says so.
-    """
-    folder = checkpoint_dir(workdir)
-    if not folder.is_dir() or not any(folder.iterdir()):
-        raise ExportError(f"no checkpoint in {workdir}; train with `python -m cast_jax.train --config=NAME[:VARIANT] "
-                          f"--config.workdir={workdir}` first, or pass the workdir of a trained run")
 
 
 def export(workdir: str, out: str, step: int | None = None, dtype: str | None = None) -> Path:
@@ -42,7 +31,6 @@ def export(workdir: str, out: str, step: int | None = None, dtype: str | None = 
 
     from cast_jax.weights import save_hf
 
-    check_has_checkpoint(workdir)
     run = open_run(workdir, step)
     if run.metadata.get("policy") != vla_policy.KIND:
         raise ExportError(f"{workdir}: only PaliGemma VLA runs export to Hugging Face, not {run.config['task']}")

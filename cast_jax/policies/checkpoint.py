@@ -73,8 +73,10 @@ def open_run(workdir: str | epath.PathLike, step: int | None = None) -> RunCheck
     with _manager(workdir) as manager:
         steps = manager.all_steps()
         if not steps:
-            raise RunNotFoundError(f"{workdir}: no complete checkpoint under {checkpoint_dir(workdir)} "
-                                   "(train a run into this workdir first: python -m cast_jax.train --config=...)")
+            raise RunNotFoundError(
+                f"no checkpoint in {workdir} (no complete step under {checkpoint_dir(workdir)}); train with "
+                f"`python -m cast_jax.train --config=NAME[:VARIANT] --config.workdir={workdir}` first, or pass the "
+                "workdir of a trained run")
         if step is None:
             step = max(steps)
         elif step not in steps:

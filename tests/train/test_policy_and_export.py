@@ -43,7 +43,7 @@ def test_load_picks_a_step_and_rejects_missing_ones(reference_run):
     assert open_run(reference_run, step=20).step == 20
     with pytest.raises(FileNotFoundError, match=r"no checkpoint for step 7; available: \[10, 20, 25, 30\]"):
         open_run(reference_run, step=7)
-    with pytest.raises(RunNotFoundError, match="no complete checkpoint"):
+    with pytest.raises(RunNotFoundError, match=r"no checkpoint in .*python -m cast_jax.train"):
         policies.load(reference_run.parent / "never_trained")
 
 
