@@ -86,7 +86,7 @@ def test_bad_input_errors(tmp_path):
 
 
 def test_a_folder_without_a_run_is_a_clear_error(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no complete checkpoint"):
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint in .*train with `python -m cast_jax.train"):
         evaluate.resolve_policy(str(tmp_path))
 
 
