@@ -1,7 +1,9 @@
-"""Stage 8: ``<out>/report.json`` and ``<out>/report.md``, counted from the stage rows alone.
+"""Stage 8: ``<out>/report.json``, ``<out>/report.md`` and ``<out>/figures/*.png``, from the stage rows alone.
 
 Per stage: rows in, kept, rejected by reason; atomic-command histograms of the original segments and
-of the augmented data; label accuracy where the backend records correctness (oracles).
+of the augmented data; label accuracy where the backend records correctness (oracles); the paper's bound
+H(l^a | o) - H(l^a | l, o) before and after augmentation (cast_jax.augment.information); pictures of a
+few decision points with their counterfactual branches (cast_jax.augment.figures).
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
-from cast_jax.augment.stages import Context
+from cast_jax.augment import figures
+from cast_jax.augment.information import Sample, bound, episode_samples
+from cast_jax.augment.stages import Context, window_segments
 
 
 def _histogram(commands: list[str]) -> dict[str, int]:
@@ -30,6 +34,28 @@ def _accuracy(flags: list[bool | None]) -> dict[str, Any] | None:
 def _flags(rows: list[dict[str, Any]]) -> list[bool | None]:
     """Per label of the rows' "correct" lists; one None for a row whose backend recorded none."""
     return [c for r in rows for c in (r["correct"] if r["correct"] is not None else [None])]
+
+
+def _samples(ctx: Context) -> tuple[list[Sample], list[Sample]]:
+    """-> (original, augmented) samples at decision points: the hindsight windows, and those plus the
+    counterfactual and atomic episodes that the write stage makes (an episode acts at every decision point it
+    observes: a counterfactual's prefix carries the executed commands, its branch frame the new one)."""
+    def observed(traj_id: str, start: int, end: int) -> list[tuple[tuple[str, int], str]]:
+        return [((traj_id, s.start), s.command.value) for s in window_segments(ctx, traj_id, start, end)]
+
+    hindsight = [sample for row in ctx.logs["filter"].rows()
+                 if row["status"] == "kept" and row["trajectory"] in ctx.trajectories
+                 for sample in episode_samples(observed(row["trajectory"], row["start"], row["end"]), row["kept"])]
+    counterfactual = []
+    for row in ctx.logs["actions"].rows():
+        if row["status"] == "kept" and row["trajectory"] in ctx.trajectories:
+            (window_start, window_end), b, prefix = row["window"], row["frame"], ctx.config.counterfactual_prefix
+            start = window_start if prefix < 0 else max(window_start, b - prefix)  # as write.episodes cuts it
+            acts = [(o, c) for o, c in observed(row["trajectory"], window_start, window_end) if start <= o[1] < b]
+            counterfactual += episode_samples([*acts, ((row["trajectory"], b), row["command"])], [row["instruction"]])
+    atomic = [sample for traj_id, segments in ctx.segments.items() for s in segments
+              for sample in episode_samples([((traj_id, s.start), s.command.value)], [s.command.value])]
+    return hindsight, hindsight + counterfactual + atomic
 
 
 def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
@@ -59,6 +85,7 @@ def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
         "actions": {"in": len(actions), "kept": len(kept_actions),
                     "rejected": {"outside_band": len(actions) - len(kept_actions)}},
     }
+    original, augmented = _samples(ctx)
     return {
         "stages": stages,
         "episodes": episodes,
@@ -74,6 +101,7 @@ def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
             "counterfactual_pairs": _accuracy([p["correct"] for r in counterfactual for p in r["pairs"]]),
             "counterfactual_episodes": _accuracy([r["correct"] for r in kept_actions]),
         },
+        "information": {"before": bound(original), "after": bound(augmented)},
     }
 
 
@@ -90,11 +118,54 @@ def markdown(report: dict[str, Any]) -> str:
     for what, acc in report["label_accuracy"].items():
         lines.append(f"- {what}: " + ("not recorded by the backend" if acc is None else
                                       f"{acc['correct']}/{acc['labels']} = {acc['accuracy']:.1%}"))
-    return "\n".join(lines) + "\n"
+    lines += _information_markdown(report["information"])
+    lines += ["", "## Counterfactual branches", ""]
+    if not report["figures"]:
+        lines.append("No decision point has kept counterfactual chunks of two or more different commands.")
+    for figure in report["figures"]:
+        branches = "; ".join(f"{b['command']}: \"{b['instruction']}\"" for b in figure["branches"])
+        lines += [f"![{figure['trajectory']} frame {figure['frame']}]({figure['file']})", "",
+                  f"{figure['trajectory']}, frame {figure['frame']}: executed {figure['executed']}; "
+                  f"counterfactual {branches}.", ""]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+INFORMATION_ROWS: tuple[tuple[str, str], ...] = (
+    ("h_command_given_observation", "H(l^a \\| o), bits"),  # "\\|": a bar inside a Markdown table cell
+    ("h_command_given_instruction_observation", "H(l^a \\| l, o), bits"),
+    ("lower_bound", "H(l^a \\| o) - H(l^a \\| l, o), bits"),
+    ("samples", "samples (episode, decision point, instruction)"),
+    ("observations", "observations (decision points)"),
+    ("observations_with_several_commands", "observations with 2+ commands"),
+    ("mean_commands_per_observation", "distinct commands per observation, mean"),
+)
+
+
+def _information_markdown(information: dict[str, dict[str, Any]]) -> list[str]:
+    lines = ["", "## Information bound", "",
+             "The paper's lower bound I(a; l | o) >= H(l^a | o) - H(l^a | l, o), estimated on the original data "
+             "(hindsight windows with the atomic commands they execute) and on the augmented dataset (hindsight, "
+             "counterfactual and atomic episodes).", "",
+             "| | before | after |", "|---|---|---|"]
+    lines += [f"| {label} | {information['before'][k]} | {information['after'][k]} |" for k, label in INFORMATION_ROWS]
+    lines += ["", "Estimator (cast_jax.augment.information): plug-in entropies of the weighted empirical distribution. "
+              "o is the identity of a decision point (trajectory, frame of a segment start); l is the instruction, "
+              "case-folded with punctuation dropped; l^a is the atomic command executed from o (the segment's, or "
+              "the counterfactual's at its branch frame). Each episode is one sample at every decision point it "
+              "observes and acts from, its weight split over its instructions.", "",
+              "Limits: with identity observations the original data, one executed command per frame, scores 0 by "
+              "construction; plug-in entropies are biased low with the few samples per decision point; an "
+              "instruction seen once at an observation determines its command, so H(l^a | l, o) is near 0 largely by "
+              "construction; where it is above 0, an instruction labels two commands at one frame (e.g. a "
+              "counterfactual's prefix carries its instruction with the executed command, and the same text is "
+              "another branch there); the number bounds I(a; l | o) only if the command is a function of the action."]
+    return lines
 
 
 def write(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
     report = build(ctx, episodes)
+    report["figures"] = figures.write(ctx.out, ctx.trajectories, ctx.segments,
+                                      (r for r in ctx.logs["actions"].rows() if r["status"] == "kept"))
     for name, text in (("report.json", json.dumps(report, indent=2) + "\n"), ("report.md", markdown(report))):
         path: Path = ctx.out / name
         tmp = path.with_suffix(".tmp")
