@@ -1,12 +1,19 @@
-"""The end-to-end demo: synthetic world -> oracle CAST labels -> RLDS -> VLA training -> closed-loop table.
+"""The end-to-end demo, CAST on the synthetic world: explore -> atomic policy -> augment -> VLA -> benchmark.
 
     python -m cast_jax.demo [--workdir=runs/nav_demo] [--trials=2] [--config.FIELD=VALUE ...]
 
-On first use it generates trajectories in the synthetic worlds into the cache folder, labels them with the
-oracle labeler (hindsight instructions for windows of each trajectory, counterfactual instructions and
-motions at their decision points) and writes them as one CAST-schema RLDS dataset. It then trains
-`nav:demo` (resuming if the workdir holds a run), and runs the closed-loop steerability benchmark on the
-trained policy. Rerunning reuses the dataset and the trained run.
+1. The scripted explorer drives `demo.num_trajectories` trajectories in generated worlds: unlabeled frames
+   and odometry in the GNM layout, like a real robot's logs (plus the scene each was driven in).
+2. A small diffusion atomic policy (`atomic:demo`) learns the six atomic commands from those same
+   trajectories (their atomic segments, labeled from odometry).
+3. `cast_jax.augment` (`augment:demo`, the oracle VLM reading the scenes) labels the trajectories in
+   hindsight, proposes counterfactual instructions at the decision points and draws their actions
+   from the atomic policy: one CAST RLDS dataset (with its report.md).
+4. `nav:demo` (the `--config.` overrides apply to it) trains on that dataset in --workdir.
+5. The closed-loop steerability benchmark scores the trained VLA on 27 held-out tasks.
+
+Each step is cached under `<cache_dir>/demo/<data key>` (1-3) or resumed in the workdir (4): a rerun redoes
+nothing that finished, and a killed one continues where it stopped.
 """
 
 from __future__ import annotations
@@ -16,68 +23,98 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-from tqdm import tqdm
+import ml_collections
 
 from cast_jax import cli
-from cast_jax.data import schema
-from cast_jax.sim.dataset import GeneratedTrajectory, build_once
 from cast_jax.train.config_loading import config_from_args, split_config_args
 
-DATASET = "sim_cast"
-WINDOW = 24  # frames per hindsight-labeled window
-STRIDE = 8  # window starts (and decision points) every STRIDE frames
-VAL_EVERY = 10  # every 10th trajectory is held out
+GENERATED = "generated"  # the explorer's trajectories, GNM layout
+ATOMIC = "atomic"  # the atomic policy's workdir
+AUGMENTED = "augmented"  # the augmentation run's folder
+DATASET = "sim_cast"  # the CAST dataset's name under <augmented>/tfds
+EXPLORED = "sim_explored"  # the unlabeled trajectories as RLDS, under <generated>/tfds
+ATOMIC_VAL_EVERY = 10  # every 10th trajectory is held out of the atomic policy's training
 
 
-def _trajectory_episodes(trajectory: GeneratedTrajectory) -> tuple[list[schema.Episode], list[str]]:
-    """Hindsight windows and their counterfactual branches for one generated trajectory."""
-    from cast_jax.sim import OracleLabeler
-    from cast_jax.sim.constants import ACTION_HORIZON, WAYPOINT_SPACING
-    from cast_jax.sim.labeler import primitive_path
-
-    positions, yaws = trajectory.positions, trajectory.yaws
-    labeler = OracleLabeler(trajectory.scene, positions, yaws)
-    episodes, texts = [], []
-    for start in range(0, len(yaws) - WINDOW, STRIDE):
-        end = start + WINDOW
-        labels = labeler.hindsight(start, end)
-        window = trajectory.episode(f"{trajectory.id}/{start}", labels, window=(start, end))
-        if labels:
-            episodes.append(window)
-            texts += labels
-        branch = STRIDE  # the decision point inside this window
-        for k, cf in enumerate(labeler.counterfactuals(start + branch)):
-            path = primitive_path(labeler.pose(start + branch), cf.command, WAYPOINT_SPACING, ACTION_HORIZON)
-            episodes.append(schema.counterfactual_episode(
-                window, start=branch - STRIDE // 2, branch_frame=branch,
-                counterfactual_positions=np.concatenate([positions[start + branch][None], path]),
-                instruction=cf.instruction, atomic_command=cf.command.value, counterfactual_index=k))
-            texts.append(cf.instruction)
-    return episodes, texts
+def _log(started: float, message: str) -> None:
+    print(f"[demo {time.perf_counter() - started:4.0f} s] {message}", flush=True)
 
 
-def build_dataset(root: Path, num_trajectories: int, seed: int, image_size: int) -> tuple[Path, Path]:
-    """Generates and labels the demo data once; returns (TFDS data_dir, instruction corpus file)."""
+def data_root(config: ml_collections.ConfigDict) -> Path:
+    """The cache folder of this data: another trajectory count, seed or image size is another folder."""
+    d = config.demo
+    key = f"n{d.num_trajectories}_s{config.seed}_px{d.image_size}_a{d.atomic_steps}"
+    return Path(config.cache_dir).expanduser() / "demo" / key
+
+
+def explore(root: Path, config: ml_collections.ConfigDict) -> Path:
+    """Step 1, once: the generated trajectories under root/generated/data (GNM layout, what the augmentation
+    reads) and as the unlabeled RLDS dataset root/generated/tfds/EXPLORED (what the atomic policy trains on)."""
+    from cast_jax.data import schema
     from cast_jax.sim import generate
+    from cast_jax.sim.dataset import GeneratedTrajectory, build_once
 
-    data_dir, corpus = root / "tfds", root / "instructions.txt"
+    folder = root / GENERATED
 
     def build() -> None:
-        dirs = generate(root / "raw", num_trajectories, seed, image_size=image_size)
+        dirs = generate(folder / "data", config.demo.num_trajectories, config.seed, image_size=config.demo.image_size)
         splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
-        texts: list[str] = []
-        for i, traj_dir in enumerate(tqdm(dirs, desc="labeling trajectories")):
-            episodes, labels = _trajectory_episodes(GeneratedTrajectory.from_dir(traj_dir))
-            splits["val" if i % VAL_EVERY == 0 else "train"] += episodes
-            texts += labels
-        schema.write_episodes(data_dir, DATASET, splits, description="cast_jax demo: oracle-labeled synthetic worlds")
-        corpus.write_text("\n".join(texts) + "\n")
-        counts = {k: len(v) for k, v in splits.items()}
-        print(f"demo dataset: {counts} episodes, {len(set(texts))} distinct instructions -> {data_dir}", flush=True)
+        for i, traj in enumerate(map(GeneratedTrajectory.from_dir, dirs)):
+            splits["val" if i % ATOMIC_VAL_EVERY == ATOMIC_VAL_EVERY - 1 else "train"].append(traj.episode(traj.id))
+        schema.write_episodes(folder / "tfds", EXPLORED, {k: v for k, v in splits.items() if v},
+                              description="cast_jax demo: explorer trajectories")
 
-    build_once(root, build)
-    return data_dir, corpus
+    build_once(folder, build)
+    return folder / "data"
+
+
+def atomic_config(root: Path, config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    from configs import atomic
+
+    c = atomic.get_config("demo")
+    c.workdir, c.cache_dir, c.seed = str(root / ATOMIC), config.cache_dir, config.seed
+    c.data.source, c.data.data_dir, c.data.name = "rlds", str(root / GENERATED / "tfds"), EXPLORED
+    if config.demo.num_trajectories < ATOMIC_VAL_EVERY:
+        c.data.eval_split, c.eval_interval = "", 0  # too few trajectories to hold any out
+    c.num_steps = config.demo.atomic_steps
+    c.save_interval = min(c.save_interval, c.num_steps)
+    c.eval_interval = min(c.eval_interval, c.num_steps)
+    c.optimizer.warmup_steps = min(c.optimizer.warmup_steps, max(c.num_steps // 10, 1))
+    return c
+
+
+def augment_config(root: Path, src: Path, atomic_workdir: str, config: ml_collections.ConfigDict
+                   ) -> ml_collections.ConfigDict:
+    from configs import augment
+
+    c = augment.get_config("demo")
+    c.src, c.out, c.name, c.seed = str(src), str(root / AUGMENTED), DATASET, config.seed
+    c.atomic_policy = atomic_workdir
+    return c
+
+
+def prepare_data(config: ml_collections.ConfigDict, started: float) -> tuple[Path, Path]:
+    """Steps 1-3: returns (the CAST dataset's TFDS data_dir, its instruction corpus file)."""
+    from cast_jax.augment import pipeline
+    from cast_jax.augment.corpus import instruction_corpus
+    from cast_jax.train import loop
+
+    root = data_root(config)
+    src = explore(root, config)
+    _log(started, f"{config.demo.num_trajectories} explorer trajectories in {src}")
+    atomic = atomic_config(root, config)
+    loop.train(atomic)
+    _log(started, f"atomic policy trained ({atomic.num_steps} steps) in {atomic.workdir}")
+    augment = augment_config(root, src, atomic.workdir, config)
+    summary = pipeline.run(augment)
+    episodes = ", ".join(f"{k} {v}" for k, v in summary["episodes"].items())
+    _log(started, f"augmented with the oracle: {episodes}; report {augment.out}/report.md")
+    corpus = root / "instructions.txt"
+    if not corpus.is_file():
+        tmp = corpus.with_suffix(".tmp")
+        tmp.write_text("\n".join(instruction_corpus(augment.out)) + "\n")
+        tmp.replace(corpus)
+    return Path(augment.out) / "tfds", corpus
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -97,15 +134,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = config_from_args(spec or "nav:demo", [("workdir", workdir), *overrides])
     from cast_jax.train import loop
 
-    root = Path(config.cache_dir).expanduser() / "demo" / DATASET
-    data_dir, corpus = build_dataset(root, config.demo.num_trajectories, config.seed, config.demo.image_size)
+    data_dir, corpus = prepare_data(config, started)
     config.unlock()
-    config.data.data_dir, config.tokenizer.train_corpus = str(data_dir), str(corpus)
+    config.data.data_dir, config.data.datasets, config.tokenizer.train_corpus = str(data_dir), DATASET, str(corpus)
     config.lock()
-    print(f"[demo] data ready after {time.perf_counter() - started:.0f} s; training {config.num_steps} steps "
-          f"in {workdir}", flush=True)
+    _log(started, f"training {config.num_steps} steps of nav:demo in {workdir}")
     loop.train(config)
-    print(f"[demo] trained after {time.perf_counter() - started:.0f} s; closed-loop evaluation", flush=True)
+    _log(started, "trained; closed-loop evaluation")
 
     from cast_jax import policies
     from cast_jax.sim import run_evaluation
@@ -119,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = run_evaluation(policy.act, out / f"run{n}", trials=trials, seed=config.seed,
                              image_size=config.demo.image_size, policy_name=f"nav:demo ({workdir})")
     print(text_table(results))
-    print(f"[demo] done in {time.perf_counter() - started:.0f} s; results in {out / f'run{n}'}", flush=True)
+    _log(started, f"done; results in {out / f'run{n}'}")
     return 0
 
 

@@ -6,6 +6,7 @@ Variants (``--config=atomic:VARIANT``):
           AdamW 1e-4, EMA 0.999 used for sampling. Trains on the synthetic worlds out of the box; real
           data: --config.data.source=rlds --config.data.data_dir=DIR --config.data.name=gnm/img96.
   tiny    a small model on 32 px synthetic frames: a few minutes on a CPU (command-following check).
+  demo    tiny, trained for fewer steps: the atomic policy of python -m cast_jax.demo.
 """
 
 from __future__ import annotations
@@ -103,4 +104,12 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.checkpoint.keep_every = 0
         c.metrics.tensorboard = False
         return c
-    raise ValueError(f"configs/atomic.py: unknown variant {variant!r}; expected: tiny (or none)")
+    if variant == "demo":  # what python -m cast_jax.demo trains to draw its counterfactual actions
+        c = get_config("tiny")
+        c.num_steps = 800
+        c.eval.num_batches = 1
+        c.log_interval = 100
+        c.eval_interval = 400
+        c.save_interval = 400
+        return c
+    raise ValueError(f"configs/atomic.py: unknown variant {variant!r}; expected: tiny, demo (or none)")

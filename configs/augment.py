@@ -3,6 +3,7 @@
 Variants:
   (none), nav  the paper's numbers: a description every 3rd frame, windows of 10-30 described frames.
   tiny         small windows and splits for tests on 30-50 frame generated trajectories.
+  demo         what python -m cast_jax.demo runs: windows of 12-28 frames on its explorer trajectories.
 
 Fields listed in `RESUMABLE_FIELDS` (cast_jax.augment.pipeline) may change between a run and its
 resume; every other field is recorded in DIR/manifest.json and must match.
@@ -47,4 +48,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.vlm.batch_size = 16
         c.progress = False
         return c
-    raise ValueError(f"unknown augment variant {variant!r}; known: nav, tiny")
+    if variant == "demo":  # python -m cast_jax.demo: 40-120 frame explorer runs, short windows (~3-7 s)
+        c.describe_every = 2
+        c.window_min, c.window_max, c.windows_per_trajectory = 6, 14, 6
+        return c
+    raise ValueError(f"unknown augment variant {variant!r}; known: nav, tiny, demo")

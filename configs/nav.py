@@ -56,16 +56,18 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         common.tiny_model(c, image_size=56)
         c.model.vision.width = 64
         c.model.text.update(width=64, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16)
-        # python -m cast_jax.demo builds this oracle-labeled synthetic-world dataset on first use.
-        c.demo = ml_collections.ConfigDict({"num_trajectories": 60, "image_size": 64})
-        c.data.data_dir = f"{common.DEFAULT_CACHE_DIR}/demo/sim_cast/tfds"
+        # python -m cast_jax.demo explores, trains the atomic policy and augments on first use; the paths
+        # below are where it caches that data for the default demo fields (cast_jax.demo.data_root).
+        c.demo = ml_collections.ConfigDict({"num_trajectories": 60, "image_size": 64, "atomic_steps": 800})
+        demo_root = f"{common.DEFAULT_CACHE_DIR}/demo/n60_s0_px64_a800"
+        c.data.data_dir = f"{demo_root}/augmented/tfds"
         c.data.datasets = "sim_cast"
         c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 1.0})
         c.data.metres_per_unit = 0.2
         c.data.augment = False
         c.data.shuffle_buffer = 5000
         c.data.num_threads = 2
-        c.tokenizer.train_corpus = f"{common.DEFAULT_CACHE_DIR}/demo/sim_cast/instructions.txt"
+        c.tokenizer.train_corpus = f"{demo_root}/instructions.txt"
         c.tokenizer.train_vocab_size = 400
         c.max_prefix_len = 20
         c.num_steps = 1500

@@ -1,4 +1,4 @@
-"""The README's first command, shrunk: data on first use, training, closed-loop evaluation, the table."""
+"""The README's first command, shrunk: explore, atomic policy, augmentation, VLA training, the benchmark table."""
 
 from __future__ import annotations
 
@@ -14,13 +14,17 @@ pytestmark = pytest.mark.slow
 
 def test_demo_runs_end_to_end(session_dirs, tmp_path):
     args = [sys.executable, "-m", "cast_jax.demo", f"--workdir={tmp_path / 'run'}", "--trials=1",
-            f"--config.cache_dir={tmp_path / 'cache'}", "--config.demo.num_trajectories=4", "--config.num_steps=10",
+            f"--config.cache_dir={tmp_path / 'cache'}", "--config.demo.num_trajectories=4",
+            "--config.demo.atomic_steps=2", "--config.num_steps=10",
             "--config.optimizer.warmup_steps=2", "--config.eval_interval=0", "--config.save_interval=10",
             "--config.data.shuffle_buffer=64"]
     out = subprocess.run(args, cwd=REPO, env=subprocess_env(session_dirs), capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    assert "demo dataset:" in out.stdout and "[demo] done" in out.stdout
+    assert "augmented with the oracle" in out.stdout and "] done; results in" in out.stdout
+    data = tmp_path / "cache" / "demo" / "n4_s0_px64_a2"
+    assert (data / "augmented" / "report.md").is_file()  # the counterfactuals came from the pipeline
+    assert (data / "atomic" / "checkpoints").is_dir()  # ... drawn by the atomic policy trained here
     table = out.stdout[out.stdout.index("task "):]
     assert "overall" in table and "/27" in table  # 27 tasks x 1 trial
     assert (tmp_path / "run" / "eval" / "run0" / "results.json").is_file()
