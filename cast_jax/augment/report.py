@@ -36,26 +36,29 @@ def _flags(rows: list[dict[str, Any]]) -> list[bool | None]:
     return [c for r in rows for c in (r["correct"] if r["correct"] is not None else [None])]
 
 
-def _samples(ctx: Context) -> tuple[list[Sample], list[Sample]]:
-    """-> (original, augmented) samples at decision points: the hindsight windows, and those plus the
-    counterfactual and atomic episodes that the write stage makes (an episode acts at every decision point it
-    observes: a counterfactual's prefix carries the executed commands, its branch frame the new one)."""
+def _samples(ctx: Context) -> dict[str, list[Sample]]:
+    """Samples at decision points: "before", the hindsight windows; "after", those plus the counterfactual
+    and atomic episodes that the write stage makes (an episode acts at every decision point it observes: a
+    counterfactual's prefix carries the executed commands, its branch frame the new one); and
+    "after_branch_frames_only", "after" less the counterfactual prefixes (how much they take away)."""
     def observed(traj_id: str, start: int, end: int) -> list[tuple[tuple[str, int], str]]:
         return [((traj_id, s.start), s.command.value) for s in window_segments(ctx, traj_id, start, end)]
 
     hindsight = [sample for row in ctx.logs["filter"].rows()
                  if row["status"] == "kept" and row["trajectory"] in ctx.trajectories
                  for sample in episode_samples(observed(row["trajectory"], row["start"], row["end"]), row["kept"])]
-    counterfactual = []
+    branches, prefixes = [], []
     for row in ctx.logs["actions"].rows():
         if row["status"] == "kept" and row["trajectory"] in ctx.trajectories:
             (window_start, window_end), b, prefix = row["window"], row["frame"], ctx.config.counterfactual_prefix
             start = window_start if prefix < 0 else max(window_start, b - prefix)  # as write.episodes cuts it
             acts = [(o, c) for o, c in observed(row["trajectory"], window_start, window_end) if start <= o[1] < b]
-            counterfactual += episode_samples([*acts, ((row["trajectory"], b), row["command"])], [row["instruction"]])
+            branches += episode_samples([((row["trajectory"], b), row["command"])], [row["instruction"]])
+            prefixes += episode_samples(acts, [row["instruction"]])
     atomic = [sample for traj_id, segments in ctx.segments.items() for s in segments
               for sample in episode_samples([((traj_id, s.start), s.command.value)], [s.command.value])]
-    return hindsight, hindsight + counterfactual + atomic
+    return {"before": hindsight, "after": hindsight + prefixes + branches + atomic,
+            "after_branch_frames_only": hindsight + branches + atomic}
 
 
 def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
@@ -85,7 +88,6 @@ def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
         "actions": {"in": len(actions), "kept": len(kept_actions),
                     "rejected": {"outside_band": len(actions) - len(kept_actions)}},
     }
-    original, augmented = _samples(ctx)
     return {
         "stages": stages,
         "episodes": episodes,
@@ -101,7 +103,7 @@ def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
             "counterfactual_pairs": _accuracy([p["correct"] for r in counterfactual for p in r["pairs"]]),
             "counterfactual_episodes": _accuracy([r["correct"] for r in kept_actions]),
         },
-        "information": {"before": bound(original), "after": bound(augmented)},
+        "information": {name: bound(samples) for name, samples in _samples(ctx).items()},
     }
 
 
@@ -144,10 +146,14 @@ INFORMATION_ROWS: tuple[tuple[str, str], ...] = (
 def _information_markdown(information: dict[str, dict[str, Any]]) -> list[str]:
     lines = ["", "## Information bound", "",
              "The paper's lower bound I(a; l | o) >= H(l^a | o) - H(l^a | l, o), estimated on the original data "
-             "(hindsight windows with the atomic commands they execute) and on the augmented dataset (hindsight, "
-             "counterfactual and atomic episodes).", "",
-             "| | before | after |", "|---|---|---|"]
-    lines += [f"| {label} | {information['before'][k]} | {information['after'][k]} |" for k, label in INFORMATION_ROWS]
+             "(before: hindsight windows with the atomic commands they execute), on the augmented dataset (after: "
+             "hindsight, counterfactual and atomic episodes), and on the latter without the counterfactual prefixes "
+             "(a counterfactual episode's frames before its branch, labeled with its instruction and the executed "
+             "commands).", "",
+             "| | " + " | ".join(name.replace("_", " ") for name in information) + " |",
+             "|---|" + "---|" * len(information)]
+    for key, label in INFORMATION_ROWS:
+        lines.append(f"| {label} | " + " | ".join(str(result[key]) for result in information.values()) + " |")
     lines += ["", "Estimator (cast_jax.augment.information): plug-in entropies of the weighted empirical distribution. "
               "o is the identity of a decision point (trajectory, frame of a segment start); l is the instruction, "
               "case-folded with punctuation dropped; l^a is the atomic command executed from o (the segment's, or "

@@ -95,7 +95,8 @@ def test_episode_samples_split_the_weight_over_the_instructions() -> None:
 
 
 @pytest.fixture(scope="module")
-def atomic_run(tmp_path_factory: pytest.TempPathFactory) -> str:
+def report_policy(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """A tiny atomic-policy run of its own (this file relies on no shared fixture but `trajectories`)."""
     from tests.augment.test_pipeline import _tiny_atomic_run
 
     return _tiny_atomic_run(tmp_path_factory.mktemp("report_atomic"))
@@ -113,14 +114,15 @@ def _report_files(out: Path) -> dict[str, str]:
 
 @pytest.mark.slow
 def test_report_has_the_bound_and_pictures_and_is_rewritten_to_the_same_bytes(
-        trajectories: list[Path], atomic_run: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        trajectories: list[Path], report_policy: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from PIL import Image
 
     src, out = trajectories[0].parents[1], tmp_path / "out"
-    assert cli.run(main, _args(src, out, atomic_run)) == 0, capsys.readouterr().err
+    assert cli.run(main, _args(src, out, report_policy)) == 0, capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
+    assert list(report["information"]) == ["before", "after", "after_branch_frames_only"]
     before, after = report["information"]["before"], report["information"]["after"]
-    for result in (before, after):
+    for result in report["information"].values():
         assert result["lower_bound"] == pytest.approx(
             result["h_command_given_observation"] - result["h_command_given_instruction_observation"], abs=2e-6)
     # Identity observations: the original data executes one command per frame.
@@ -144,19 +146,21 @@ def test_report_has_the_bound_and_pictures_and_is_rewritten_to_the_same_bytes(
     first = _report_files(out)
     for name in first:
         (out / name).unlink()  # the rerun must write them again, not find them
-    assert cli.run(main, _args(src, out, atomic_run)) == 0, capsys.readouterr().err
+    assert cli.run(main, _args(src, out, report_policy)) == 0, capsys.readouterr().err
     assert _report_files(out) == first
 
 
-def test_figures_pick_the_first_points_with_two_different_commands() -> None:
+def test_figures_pick_the_first_point_with_two_different_commands_per_trajectory() -> None:
     from cast_jax.augment.figures import decision_points
 
     def row(traj: str, frame: int, index: int, command: str) -> dict:
         return {"key": f"{traj}:{frame}:{index}", "trajectory": traj, "frame": frame, "command": command}
 
     rows = [row("b/t", 3, 0, "turn left"), row("b/t", 3, 1, "stop"), row("a/t", 9, 0, "stop"),
-            row("a/t", 9, 1, "stop"), row("a/t", 5, 1, "go forward"), row("a/t", 5, 0, "turn right")]
+            row("a/t", 9, 1, "stop"), row("a/t", 12, 0, "stop"), row("a/t", 12, 1, "turn left"),
+            row("c/t", 4, 0, "stop"), row("a/t", 5, 1, "go forward"), row("a/t", 5, 0, "turn right")]
     points = decision_points(rows, count=5)
-    assert [(t, b) for t, b, _ in points] == [("a/t", 5), ("b/t", 3)]  # a/t 9 has one command only
+    # a/t 9 and c/t 4 have one command only; a/t 12 is the second point of a trajectory already drawn.
+    assert [(t, b) for t, b, _ in points] == [("a/t", 5), ("b/t", 3)]
     assert [r["command"] for r in points[0][2]] == ["turn right", "go forward"]
     assert decision_points(rows, count=1) == points[:1]
