@@ -1,7 +1,8 @@
 """Stage 7: the finished rows as a CAST-schema RLDS dataset, ``<out>/tfds/<name>/1.0.0``.
 
 The dataset is written into a scratch folder and renamed into place, so ``<out>/tfds`` exists only
-complete; a rerun finds it and writes nothing.
+complete; a rerun finds it and writes nothing. Its bytes depend on the rows alone, not on the process that
+writes them (a resumed run's dataset is an uninterrupted run's).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import collections
 import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import ml_collections
 import numpy as np
@@ -64,6 +66,23 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
     return out
 
 
+def canonical_records(folder: Path) -> None:
+    """Rewrites every TFRecord file under `folder` with its examples serialized deterministically.
+
+    TFDS serializes a tf.train.Example with SerializeToString(), whose order of the Example's feature map
+    (upb's hash table) differs from process to process: the same episodes would be other bytes in a resumed
+    run than in an uninterrupted one.
+    """
+    import tensorflow as tf
+
+    for path in sorted(folder.rglob("*.tfrecord-*")):
+        tmp = path.with_name(path.name + ".tmp")
+        with tf.io.TFRecordWriter(str(tmp)) as writer:
+            for record in tf.data.TFRecordDataset(str(path)).as_numpy_iterator():
+                writer.write(tf.train.Example.FromString(record).SerializeToString(deterministic=True))
+        tmp.replace(path)
+
+
 def write(ctx: Context) -> dict[str, int]:
     """Writes the dataset unless it is already there; returns its episode counts per split and branch."""
     final, scratch = ctx.out / TFDS_DIR, ctx.out / SCRATCH_DIR
@@ -78,6 +97,7 @@ def write(ctx: Context) -> dict[str, int]:
     schema.write_episodes(scratch, ctx.config.name, {k: v for k, v in splits.items() if v},
                           description="CAST augmentation (cast_jax.augment): hindsight, counterfactual and "
                                       "atomic episodes.")
+    canonical_records(scratch)
     counts = {split: len(eps) for split, eps in splits.items()}
     counts.update(collections.Counter(e.branch.label for eps in splits.values() for e in eps))
     counts = dict(sorted(counts.items()))  # the order a rerun reads back from the file
