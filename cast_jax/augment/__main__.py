@@ -1,7 +1,8 @@
 """``python -m cast_jax.augment --config=augment[:VARIANT] --config.src=ROOT --config.out=DIR
 --config.atomic_policy=WORKDIR [--config.a.b=value ...]``: unlabeled trajectories -> a CAST RLDS dataset.
 
-Stages and resumption: cast_jax.augment.pipeline. Prints one summary line per stage and the VLM counters.
+Stages and resumption: cast_jax.augment.pipeline. Prints one summary line per stage (with the rows this run
+wrote and its seconds), the dataset's episodes and the VLM counters.
 """
 
 from __future__ import annotations
@@ -20,8 +21,11 @@ def main(argv: list[str]) -> int:
         raise cli.UsageError(f"unknown arguments {rest}; expected --config=augment[:VARIANT] and --config.a.b=value")
     config = config_from_args(spec or "augment", overrides)
     summary = pipeline.run(config)
+    seconds, written = summary["seconds"], summary["rows_written"]
     for stage, counts in summary["stages"].items():
-        print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+        print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in counts.items())
+              + f" [{written[stage]} rows written, {seconds[stage]:.2f} s]")
+    print(f"write: {seconds['write']:.2f} s; report: {seconds['report']:.2f} s")
     print("episodes: " + ", ".join(f"{k} {v}" for k, v in summary["episodes"].items()))
     vlm = summary["vlm"]
     print(f"vlm: {vlm['requests_sent']} requests sent in {vlm['calls']} calls, {vlm['cache_hits']} answered "

@@ -10,8 +10,11 @@ source is refused before any work, and nothing is overwritten.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -117,8 +120,17 @@ def _write_json(path: Path, value: Any) -> None:
     tmp.replace(path)
 
 
+@contextlib.contextmanager
+def _timed(seconds: dict[str, float], name: str) -> Iterator[None]:
+    start = time.perf_counter()
+    yield
+    seconds[name] = time.perf_counter() - start
+
+
 def run(config: ml_collections.ConfigDict) -> dict[str, Any]:
-    """Runs (or resumes) every stage; returns the report plus this run's "vlm" counters and "rows_written"."""
+    """Runs (or resumes) every stage; returns the report plus this run's "vlm" counters, "rows_written" and
+    "seconds" (wall time of each stage, then "write" and "report"; not in report.json, which a rerun must
+    leave byte for byte)."""
     check_config(config)
     src, out = Path(config.src).resolve(), Path(config.out).resolve()
     found = ingest.discover(src)
@@ -130,18 +142,22 @@ def run(config: ml_collections.ConfigDict) -> dict[str, Any]:
 
     logs = {stage: RowLog(out / ROWS_DIR / f"{stage}.jsonl") for stage in stages.STAGES}
     vlm_backend = backend(config, src)
+    seconds: dict[str, float] = {}
     with AnswerStore(out / ANSWERS_DIR, vlm_backend.name) as store:
         vlm = CachedBackend(vlm_backend, store, batch_size=config.vlm.batch_size)
         ctx = stages.Context(config, out, vlm, policy, logs)
-        stages.ingest(ctx, found)
-        stages.decompose_stage(ctx)
-        stages.describe(ctx)
-        stages.summarize(ctx)
-        stages.filter_stage(ctx)
-        stages.counterfactual(ctx)
-        stages.actions(ctx)
-    counts = write.write(ctx)
-    summary = report.write(ctx, counts)
+        with _timed(seconds, "ingest"):
+            stages.ingest(ctx, found)
+        for name, stage in (("decompose", stages.decompose_stage), ("describe", stages.describe),
+                            ("summarize", stages.summarize), ("filter", stages.filter_stage),
+                            ("counterfactual", stages.counterfactual), ("actions", stages.actions)):
+            with _timed(seconds, name):
+                stage(ctx)
+    with _timed(seconds, "write"):
+        counts = write.write(ctx)
+    with _timed(seconds, "report"):
+        summary = report.write(ctx, counts)
     summary["vlm"] = {"calls": vlm.calls, "requests_sent": vlm.requests_sent, "cache_hits": vlm.cache_hits}
     summary["rows_written"] = {stage: log.written for stage, log in logs.items()}
+    summary["seconds"] = seconds
     return summary
