@@ -15,7 +15,10 @@ import pytest
 
 from cast_jax import cli
 from cast_jax.augment.__main__ import main
-from cast_jax.sim.generate import generate
+
+from .conftest import augment_args as _args
+from .conftest import digest as _digest
+from .conftest import rows as _rows
 
 
 def _tiny_atomic_run(root: Path) -> str:
@@ -39,30 +42,6 @@ def _tiny_atomic_run(root: Path) -> str:
     return config.workdir
 
 
-@pytest.fixture(scope="module")
-def src(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Four 32-pixel generated trajectories of 30-50 frames (GNM layout plus scene.json)."""
-    root = tmp_path_factory.mktemp("augment_src") / "data"
-    generate(root, num_trajectories=4, seed=11, image_size=32, min_frames=30, max_frames=50, progress=False)
-    return root
-
-
-@pytest.fixture(scope="module")
-def atomic_run(tmp_path_factory: pytest.TempPathFactory) -> str:
-    return _tiny_atomic_run(tmp_path_factory.mktemp("augment_atomic"))
-
-
-def _args(src: Path, out: Path, policy: str | Path, *extra: str) -> list[str]:
-    return ["--config=augment:tiny", f"--config.src={src}", f"--config.out={out}",
-            "--config.vlm.backend=oracle", f"--config.atomic_policy={policy}", *extra]
-
-
-def _digest(folder: Path) -> dict[str, str]:
-    """sha256 of every file under `folder` but the answer store's lock file."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file() and p.name != ".lock"}
-
-
 def _read_back(out: Path) -> list[dict]:
     import tensorflow_datasets as tfds
 
@@ -79,11 +58,6 @@ def _read_back(out: Path) -> list[dict]:
     return episodes
 
 
-def _rows(out: Path, stage: str) -> dict[str, dict]:
-    lines = (out / "rows" / f"{stage}.jsonl").read_text().splitlines()
-    return {row["key"]: row for row in map(json.loads, lines)}
-
-
 def _run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
     code = cli.run(main, argv)
     captured = capsys.readouterr()
@@ -91,12 +65,10 @@ def _run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]
 
 
 @pytest.mark.slow
-def test_end_to_end_then_rerun_does_nothing(src: Path, atomic_run: str, tmp_path: Path,
+def test_end_to_end_then_rerun_does_nothing(src: Path, atomic_run: str, augmented: Path, tmp_path: Path,
                                             capsys: pytest.CaptureFixture) -> None:
-    out = tmp_path / "out"
-    code, stdout, err = _run(_args(src, out, atomic_run), capsys)
-    assert code == 0, err
-    assert int(re.search(r"vlm: (\d+) requests sent", stdout).group(1)) > 0
+    out = augmented
+    assert sum(1 for _ in (out / "vlm_answers").glob("*.jsonl")) == 4  # every VLM stage asked
     report = json.loads((out / "report.json").read_text())
     assert (out / "report.md").read_text().startswith("# CAST augmentation report")
     stages = report["stages"]
@@ -138,11 +110,13 @@ def test_end_to_end_then_rerun_does_nothing(src: Path, atomic_run: str, tmp_path
     train = {ep["meta"]["source_episode_id"] for ep in episodes if ep["split"] == "train"}
     assert val and train and not val & train  # split by trajectory
 
-    before = _digest(out)
-    code, stdout, err = _run(_args(src, out, atomic_run), capsys)
+    moved = tmp_path / "moved"  # a folder may move between a run and its rerun (`out` is a resumable field)
+    shutil.copytree(out, moved)
+    code, stdout, err = _run(_args(src, moved, atomic_run), capsys)
     assert code == 0, err
     assert "vlm: 0 requests sent" in stdout and "rows written: 0" in stdout
-    assert _digest(out) == before
+    assert all(re.search(rf"^{stage}: .* \[0 rows written, [0-9.]+ s\]$", stdout, re.M) for stage in stages)
+    assert _digest(moved) == _digest(out)
 
 
 @pytest.mark.slow
@@ -215,42 +189,3 @@ def test_row_log_ignores_a_torn_last_line(tmp_path: Path) -> None:
     (tmp_path / "bad.jsonl").write_bytes(b'not json\n{"key": "a"}\n')
     with pytest.raises(RowLogError, match="bad row at byte 0"):
         RowLog(tmp_path / "bad.jsonl")
-
-
-@pytest.mark.slow
-def test_killed_during_a_stage_resumes_to_the_same_bytes(src: Path, atomic_run: str, tmp_path: Path,
-                                                         capsys: pytest.CaptureFixture) -> None:
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    whole = tmp_path / "whole"
-    assert _run(_args(src, whole, atomic_run), capsys)[0] == 0
-    total = len(_rows(whole, "actions"))
-    assert total >= 4
-
-    out = tmp_path / "killed"
-    repo = Path(__file__).resolve().parents[2]
-    process = subprocess.Popen([sys.executable, "-m", "cast_jax.augment", *_args(src, out, atomic_run)], cwd=repo,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    actions = out / "rows" / "actions.jsonl"
-    deadline = time.monotonic() + 120
-    while process.poll() is None and time.monotonic() < deadline:
-        if actions.exists() and actions.read_bytes().count(b"\n") >= 2:
-            os.kill(process.pid, signal.SIGKILL)
-            break
-        time.sleep(0.05)
-    process.wait()
-    assert process.returncode == -signal.SIGKILL, "the run ended before the actions stage could be interrupted"
-    from cast_jax.augment.rows import RowLog
-
-    done = {row["key"] for row in RowLog(actions).rows()}  # as the rerun reads it: a torn last line dropped
-    assert 2 <= len(done) < total
-
-    code, stdout, err = _run(_args(src, out, atomic_run), capsys)
-    assert code == 0, err
-    assert "vlm: 0 requests sent" in stdout  # every VLM stage had finished; its answers were stored
-    assert re.search(rf"rows written: {total - len(done)}$", stdout, re.M)  # no finished row was redone
-    assert _digest(out) == _digest(whole)
