@@ -63,8 +63,9 @@ def _view(ax: Any, paths: Sequence[np.ndarray]) -> None:
 
 
 def draw(traj: Trajectory, segment: Segment, window: tuple[int, int], branches: Sequence[dict[str, Any]]) -> bytes:
-    """The PNG of one decision point: `segment` is the executed one starting there; `branches` are kept
-    action rows ("poses" [H+1, 3] world (x, y, yaw), "command", "instruction") branching from it."""
+    """The PNG of one decision point: `segment` is the executed one starting there, `window` the frames
+    (start, end), inclusive, drawn in bold; `branches` are kept action rows ("poses" [H+1, 3] world
+    (x, y, yaw), "command", "instruction") branching from it."""
     b = segment.start
     fig = Figure(figsize=(9.0, 4.9), dpi=80)
     image_ax, map_ax = fig.subplots(1, 2, width_ratios=(1, 1.6))
