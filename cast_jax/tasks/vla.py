@@ -64,7 +64,8 @@ class VLATask:
             self.model_config = build_model_config(config.model, vocab)
             a = config.actions
             self.action_tokenizer = BinActionTokenizer(num_bins=a.num_bins, horizon=a.horizon, action_dim=a.dim,
-                                                       first_token_id=vocab.first_action_id, low=a.low, high=a.high)
+                                                       first_token_id=vocab.first_action_id, low=a.low, high=a.high,
+                                                       order=a.order)
             self.max_prefix_len = config.max_prefix_len
             # The synthetic stream's (identity) maps until train_stream has built the pipeline's.
             self.normalizations: dict[str, ActionNormalization] = synthetic.normalizations()

@@ -1,7 +1,15 @@
 """Uniform-bin action tokenizer: normalized actions in [low, high] <-> action token ids.
 
 Actions are chunks of shape [..., horizon, action_dim] (already normalized by the dataset statistics).
-Tokens are laid out step-major: [x0, y0, x1, y1, ...], i.e. ``actions.reshape(..., horizon * action_dim)``.
+Tokens are laid out step-major, in one of two step orders:
+  "step_major"          [x0, y0, x1, y1, ..., x_{H-1}, y_{H-1}], i.e. ``actions.reshape(..., H * D)``;
+  "reverse_step_major"  [x_{H-1}, y_{H-1}, ..., x0, y0]: the far end of the chunk is decoded first.
+Decoding is autoregressive, so the order decides what the first, unconditioned tokens must carry. In
+forward order the first step of a smooth chunk is nearly the current motion and every later step is
+nearly a copy of the one before; teacher forcing then rewards copying, and greedy decoding repeats a
+first step chosen without looking (a policy that drives straight ahead whatever it is told). Reversed,
+the first token is where the robot is heading at the end of the chunk: it depends on the image and
+the instruction, and the nearer steps follow from it.
 Works on numpy and jax arrays alike (the array module is taken from the input).
 """
 
@@ -17,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 FORMAT_VERSION = 1
+ORDERS: tuple[str, ...] = ("step_major", "reverse_step_major")
 
 
 def _xp(x: Any):
@@ -34,6 +43,7 @@ class BinActionTokenizer:
       first_token_id: vocabulary id of bin 0; bin i is `first_token_id + i`.
       low, high: the normalized action range; values outside are clipped (and should be counted by the
         data pipeline, since clipping loses information).
+      order: the step order of the token sequence (`ORDERS`, see the module docstring).
     """
 
     num_bins: int
@@ -42,6 +52,7 @@ class BinActionTokenizer:
     first_token_id: int
     low: float = -1.0
     high: float = 1.0
+    order: str = "step_major"
 
     def __post_init__(self):
         if self.num_bins < 2:
@@ -50,6 +61,8 @@ class BinActionTokenizer:
             raise ValueError(f"horizon and action_dim must be >= 1, got {self.horizon}, {self.action_dim}")
         if not self.high > self.low:
             raise ValueError(f"need high > low, got low={self.low} high={self.high}")
+        if self.order not in ORDERS:
+            raise ValueError(f"unknown action token order {self.order!r}; expected one of {ORDERS}")
 
     @property
     def num_tokens(self) -> int:
@@ -73,6 +86,8 @@ class BinActionTokenizer:
         x = xp.clip(xp.asarray(actions, dtype=xp.float32), self.low, self.high)
         bins = xp.floor((x - self.low) / self.bin_width).astype(xp.int32)
         bins = xp.clip(bins, 0, self.num_bins - 1)  # x == high lands in the last bin
+        if self.order == "reverse_step_major":
+            bins = xp.flip(bins, axis=-2)
         return bins.reshape(*actions.shape[:-2], self.num_tokens) + self.first_token_id
 
     def decode(self, tokens):
@@ -89,7 +104,10 @@ class BinActionTokenizer:
         values = self.low + (bins.astype(xp.float32) + 0.5) * self.bin_width
         values = xp.where(valid, values, xp.nan)
         shape = (*tokens.shape[:-1], self.horizon, self.action_dim)
-        return values.reshape(shape), valid.reshape(shape)
+        values, valid = values.reshape(shape), valid.reshape(shape)
+        if self.order == "reverse_step_major":
+            values, valid = xp.flip(values, axis=-2), xp.flip(valid, axis=-2)
+        return values, valid
 
     def logits_mask(self, vocab_size: int) -> np.ndarray:
         """bool [vocab_size]: the tokens constrained decoding may emit (the action bins; a chunk has a fixed
@@ -99,8 +117,7 @@ class BinActionTokenizer:
         return mask
 
     def to_dict(self) -> dict[str, Any]:
-        return {"format_version": FORMAT_VERSION, "type": "uniform_bins", "order": "step_major",
-                **dataclasses.asdict(self)}
+        return {"format_version": FORMAT_VERSION, "type": "uniform_bins", **dataclasses.asdict(self)}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BinActionTokenizer:

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -37,6 +39,34 @@ def test_step_major_order_and_edges():
     t = TOK.encode(actions) - TOK.first_token_id
     assert list(t[:4]) == [0, 127, 127, 0]  # [x0, y0, x1, y1]
     assert TOK.encode(actions[None]).shape == (1, 16)
+
+
+REVERSED = dataclasses.replace(TOK, order="reverse_step_major")
+
+
+def test_reverse_order_puts_the_last_step_first():
+    actions = np.zeros((8, 2), np.float32)
+    actions[7] = [-1.0, 1.0]
+    t = REVERSED.encode(actions) - TOK.first_token_id
+    assert list(t[:2]) == [0, 127]  # [x7, y7, x6, ...]
+    np.testing.assert_array_equal(REVERSED.encode(actions), TOK.encode(actions[::-1].copy()))
+
+
+@given(chunks)
+@settings(max_examples=50, deadline=None)
+def test_both_orders_decode_to_the_same_chunk(actions):
+    for tok in (TOK, REVERSED):
+        decoded, _ = tok.decode(tok.encode(actions))
+        np.testing.assert_array_equal(decoded, TOK.decode(TOK.encode(actions))[0])
+        decoded_jax, _ = tok.decode(jnp.asarray(tok.encode(actions)))
+        np.testing.assert_array_equal(np.asarray(decoded_jax), decoded)
+
+
+def test_order_is_serialized_and_checked(tmp_path):
+    REVERSED.save(tmp_path / "r.json")
+    assert BinActionTokenizer.load(tmp_path / "r.json") == REVERSED
+    with pytest.raises(ValueError, match="unknown action token order 'sideways'"):
+        dataclasses.replace(TOK, order="sideways")
 
 
 def test_numpy_and_jax_agree():
