@@ -80,6 +80,7 @@ def paligemma_fields(c: ml_collections.ConfigDict, *, num_bins: int, horizon: in
     c.actions.low = -1.0
     c.actions.high = 1.0
     c.actions.order = "step_major"  # or "reverse_step_major" (cast_jax.tokenizers.action.ORDERS)
+    c.actions.decoding = "argmax"  # or "median": how evaluation and the policy pick each bin (decode.RULES)
 
     c.tokenizer = ml_collections.ConfigDict()
     c.tokenizer.path = ""  # the Gemma sentencepiece model (paligemma_tokenizer.model)

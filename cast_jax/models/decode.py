@@ -16,17 +16,30 @@ import jax.numpy as jnp
 from cast_jax.models.paligemma import PaliGemma
 from cast_jax.tokenizers import vocab
 
+RULES: tuple[str, ...] = ("argmax", "median")
 
-def _pick(logits: jax.Array, rng: jax.Array, temperature: float, logits_mask: jax.Array | None) -> jax.Array:
-    """logits [B, V] -> int32 [B]: argmax when temperature == 0, else a sample at that temperature."""
+
+def _pick(logits: jax.Array, rng: jax.Array, temperature: float, logits_mask: jax.Array | None,
+          rule: str = "argmax") -> jax.Array:
+    """logits [B, V] -> int32 [B]: a sample at `temperature` > 0; at 0, the `rule`'s token:
+
+    "argmax": the most likely token.
+    "median": the token where the cumulative probability, in id order over the allowed tokens, first reaches
+      one half. For ordinal tokens (action bins) this is the point estimate with the least expected absolute
+      error; argmax picks the narrowest peak instead, e.g. "straight ahead" when most of the mass is spread
+      over the many bins of a turn.
+    """
     if logits_mask is not None:
         logits = jnp.where(logits_mask, logits, -jnp.inf)
-    if temperature == 0.0:
-        return jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    return jax.random.categorical(rng, logits / temperature, axis=-1).astype(jnp.int32)
+    if temperature > 0.0:
+        return jax.random.categorical(rng, logits / temperature, axis=-1).astype(jnp.int32)
+    if rule == "median":
+        cdf = jnp.cumsum(jax.nn.softmax(logits.astype(jnp.float32), axis=-1), axis=-1)
+        return jnp.argmax(cdf >= 0.5, axis=-1).astype(jnp.int32)
+    return jnp.argmax(logits, axis=-1).astype(jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "max_new_tokens", "temperature", "eos_id", "use_cache"))
+@functools.partial(jax.jit, static_argnames=("model", "max_new_tokens", "temperature", "rule", "eos_id", "use_cache"))
 def generate(
     model: PaliGemma,
     params: Any,
@@ -39,6 +52,7 @@ def generate(
     temperature: float = 0.0,
     rng: jax.Array | None = None,
     logits_mask: jax.Array | None = None,
+    rule: str = "argmax",
     eos_id: int = vocab.EOS_ID,
     use_cache: bool = True,
 ) -> jax.Array:
@@ -48,9 +62,10 @@ def generate(
       model: the PaliGemma module (hashable: its config is frozen).
       params: its parameters.
       image: [B, S, S, 3]; tokens, input_mask, mask_ar: [B, T], prompts padded at the end.
-      temperature: 0 for greedy decoding.
+      temperature: 0 for deterministic decoding by `rule`, > 0 for sampling.
       rng: key for sampling (required when temperature > 0); step i uses the i-th split of it on either path.
       logits_mask: optional bool [V]; False entries are never emitted (e.g. only action tokens + EOS).
+      rule: "argmax" or "median" (`_pick`); the median needs ordinal allowed tokens (the action bins).
       use_cache: KV cache (prefill + one-token steps) or full recomputation of the sequence at every step.
 
     Returns:
@@ -58,8 +73,10 @@ def generate(
     """
     if temperature > 0.0 and rng is None:
         raise ValueError("sampling with temperature > 0 needs an rng key")
+    if rule not in RULES:
+        raise ValueError(f"unknown decoding rule {rule!r}; expected one of {RULES}")
     keys = jax.random.split(jax.random.key(0) if rng is None else rng, max_new_tokens)
-    pick = functools.partial(_pick, temperature=temperature, logits_mask=logits_mask)
+    pick = functools.partial(_pick, temperature=temperature, logits_mask=logits_mask, rule=rule)
     run = _cached if use_cache else _recomputed
     out = run(model, params, image, tokens, input_mask, mask_ar, keys, pick)  # [B, max_new_tokens]
     # Everything after an example's first EOS becomes PAD (the loops keep stepping those rows harmlessly).

@@ -23,10 +23,12 @@ from cast_jax.tokenizers.action import BinActionTokenizer
 KIND = "vla"  # the "policy" entry of a VLA run's metadata
 
 
-def greedy_action_tokens(model: PaliGemma, params: Any, batch: VLABatch, action: BinActionTokenizer) -> jax.Array:
-    """The greedy chunk int32 [B, H*D], decoding constrained to the action bins, from a prompt-only batch."""
+def action_tokens(model: PaliGemma, params: Any, batch: VLABatch, action: BinActionTokenizer,
+                  rule: str = "argmax") -> jax.Array:
+    """The chunk's tokens int32 [B, H*D], decoded by `rule` (cast_jax.models.decode.RULES) and constrained to
+    the action bins, from a prompt-only batch."""
     return decode.generate(model, params, batch.image, batch.tokens, batch.input_mask, batch.mask_ar,
-                           max_new_tokens=action.num_tokens,
+                           max_new_tokens=action.num_tokens, rule=rule,
                            logits_mask=jnp.asarray(action.logits_mask(model.config.vocab_size)))
 
 
@@ -46,7 +48,8 @@ class VLAPolicy:
         if dataset is not None and dataset not in self.normalizations:
             raise ValueError(f"unknown dataset {dataset!r}; this model knows {names}")
         self.normalization = self.normalizations[dataset or names[0]]
-        self._generate = jax.jit(lambda p, b: greedy_action_tokens(self.model, p, b, self.tokenizer.action))
+        self.decoding = metadata.get("decoding", "argmax")  # runs from before the field decoded by argmax
+        self._generate = jax.jit(lambda p, b: action_tokens(self.model, p, b, self.tokenizer.action, self.decoding))
 
     @staticmethod
     def abstract_params(metadata: dict[str, Any]) -> Any:
@@ -82,7 +85,7 @@ class VLAPolicy:
         return make_model_inputs(images, instructions, None, encoder=self.encoder)
 
     def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """The greedy action tokens int32 [H*D] (what `act` decodes)."""
+        """The action tokens int32 [H*D] (what `act` decodes), chosen by the run's decoding rule."""
         return np.asarray(self._generate(self.params, self.inputs(np.asarray(image)[None], [instruction])))[0]
 
     def act(self, image: np.ndarray, instruction: str) -> np.ndarray:

@@ -143,6 +143,7 @@ class VLATask:
             "tokenizer": self.tokenizer_spec().to_metadata(),
             "action_normalization": maps_to_json(self.normalizations),
             "metres_per_unit": self.metres_per_unit,
+            "decoding": self.config.actions.decoding,
             "statistics": self.statistics,
         }
 
@@ -216,7 +217,7 @@ class VLATask:
         return loss, {"token_accuracy": accuracy, **{k: s / jnp.maximum(c, 1.0) for k, (s, c) in errors.items()}}
 
     def evaluate(self, params: Params, batch: VLABatch, rng: jax.Array) -> dict[str, SumCount]:
-        del rng  # greedy decoding
+        del rng  # deterministic decoding (config.actions.decoding)
         prompt = self.prompt_only(batch)
         tokens = self._generate(params, prompt)
         out = {f"decoded_{k}": v for k, v in self._action_errors(tokens, batch).items()}
@@ -277,5 +278,6 @@ class VLATask:
                         mask_ar=jnp.zeros_like(keep), loss_mask=jnp.zeros_like(keep))
 
     def _generate(self, params: Params, prompt: VLABatch) -> jax.Array:
-        """Greedy action tokens int32 [B, H*D] (the policy's decoding)."""
-        return vla_policy.greedy_action_tokens(self.model, params, prompt, self.action_tokenizer)
+        """Action tokens int32 [B, H*D], decoded as the policy decodes them."""
+        return vla_policy.action_tokens(self.model, params, prompt, self.action_tokenizer,
+                                        self.config.actions.decoding)

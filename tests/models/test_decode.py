@@ -61,3 +61,28 @@ def test_sampling_without_key_is_an_error(setup):
     model, params, image, tokens, input_mask, mask_ar = setup
     with pytest.raises(ValueError, match="rng"):
         decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=2, temperature=1.0)
+
+
+def test_median_rule_picks_the_bulk_not_the_narrow_peak():
+    # One bin holds 30% (the argmax); 70% is spread over ten bins above it: the median lies in that spread.
+    probs = np.full(16, 1e-9)
+    probs[3] = 0.3
+    probs[6:16] = 0.07
+    logits = jnp.log(jnp.asarray(probs / probs.sum()))[None]
+    mask = jnp.ones(16, bool).at[0].set(False)
+    pick = lambda rule: int(decode._pick(logits, jax.random.key(0), 0.0, mask, rule)[0])
+    assert pick("argmax") == 3
+    assert pick("median") == 8  # cumulative 0.3, 0.37, 0.44, 0.51 at bins 3, 6, 7, 8
+
+
+def test_median_equals_argmax_on_a_one_hot_distribution_and_cached_equals_full(setup):
+    logits = jnp.full((2, 10), -30.0).at[0, 4].set(0.0).at[1, 9].set(0.0)
+    for rule in decode.RULES:
+        np.testing.assert_array_equal(decode._pick(logits, jax.random.key(0), 0.0, None, rule), [4, 9])
+    model, params, image, tokens, input_mask, mask_ar = setup
+    kw = dict(max_new_tokens=6, rule="median")
+    np.testing.assert_array_equal(decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw),
+                                  decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw,
+                                                  use_cache=False))
+    with pytest.raises(ValueError, match="unknown decoding rule 'mode'"):
+        decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=2, rule="mode")

@@ -44,3 +44,13 @@ def test_the_checkpointed_spec_embeds_the_tokenizer(task, policy):
     assert policy.tokenizer.model_bytes() == task.text_tokenizer.serialized_model()
     assert meta["max_prefix_len"] == task.max_prefix_len and meta["prompt_template"] == "{instruction}"
     assert policy.action_tokenizer == task.action_tokenizer
+
+
+def test_the_policy_decodes_as_the_run_was_configured(tmp_path):
+    config = config_from_args("nav:tiny", [("cache_dir", str(tmp_path)), ("workdir", str(tmp_path / "run")),
+                                           ("actions.order", "reverse_step_major"), ("actions.decoding", "median")])
+    task = VLATask(config)
+    policy = VLAPolicy.from_metadata(task.metadata(), params=None)
+    assert policy.decoding == "median" and policy.action_tokenizer.order == "reverse_step_major"
+    old = {k: v for k, v in task.metadata().items() if k != "decoding"}  # a run from before the field
+    assert VLAPolicy.from_metadata(old, params=None).decoding == "argmax"
