@@ -154,6 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = run_evaluation(policy.act, out / f"run{n}", trials=trials, seed=config.seed,
                              image_size=config.demo.image_size, policy_name=f"nav:demo ({workdir})")
     print(text_table(results))
+    print("success = the task's detector fired (reached / beside / along) without touching anything else, within "
+          "the step budget. For scale (seed 0, 5 trials per task): the privileged planner scores 100%, driving "
+          "straight ahead (`forward`) 1%, random chunks 1%.")
     _log(started, f"done; results in {out / f'run{n}'}")
     return 0
 
