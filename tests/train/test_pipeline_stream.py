@@ -1,5 +1,5 @@
 """The input pipeline as a trainer stream: its saved position continues the exact stream in a new process,
-on the demo's oracle-labeled synthetic-world data."""
+on the demo's data (explored, augmented with the oracle and a 2-step atomic policy)."""
 
 from __future__ import annotations
 
@@ -16,11 +16,12 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def demo_config(tmp_path_factory):
     root = tmp_path_factory.mktemp("demo")
-    data_dir, corpus = demo.build_dataset(root / "data", num_trajectories=4, seed=0, image_size=32)
+    settings = [("workdir", str(root / "run")), ("cache_dir", str(root / "cache")), ("demo.num_trajectories", "4"),
+                ("demo.image_size", "32"), ("demo.atomic_steps", "2")]
+    data_dir, corpus = demo.prepare_data(config_from_args("nav:demo", settings), started=0.0)
     return config_from_args("nav:demo", [
-        ("workdir", str(root / "run")), ("cache_dir", str(root / "cache")), ("data.data_dir", str(data_dir)),
-        ("tokenizer.train_corpus", str(corpus)), ("batch_size", "4"), ("data.shuffle_buffer", "64"),
-        ("data.num_threads", "1")])
+        *settings, ("data.data_dir", str(data_dir)), ("tokenizer.train_corpus", str(corpus)), ("batch_size", "4"),
+        ("data.shuffle_buffer", "64"), ("data.num_threads", "1")])
 
 
 def _take(stream, n):
