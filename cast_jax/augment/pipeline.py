@@ -146,9 +146,8 @@ def run(config: ml_collections.ConfigDict) -> dict[str, Any]:
     with AnswerStore(out / ANSWERS_DIR, vlm_backend.name) as store:
         vlm = CachedBackend(vlm_backend, store, batch_size=config.vlm.batch_size)
         ctx = stages.Context(config, out, vlm, policy, logs)
-        with _timed(seconds, "ingest"):
-            stages.ingest(ctx, found)
-        for name, stage in (("decompose", stages.decompose_stage), ("describe", stages.describe),
+        for name, stage in (("ingest", lambda c: stages.ingest(c, found)),
+                            ("decompose", stages.decompose_stage), ("describe", stages.describe),
                             ("summarize", stages.summarize), ("filter", stages.filter_stage),
                             ("counterfactual", stages.counterfactual), ("actions", stages.actions)):
             with _timed(seconds, name):

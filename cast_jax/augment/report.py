@@ -17,6 +17,7 @@ from cast_jax.atomic_commands import ATOMIC_COMMANDS
 from cast_jax.augment import figures
 from cast_jax.augment.information import Sample, bound, episode_samples
 from cast_jax.augment.stages import Context, window_segments
+from cast_jax.augment.write import counterfactual_start
 
 
 def _histogram(commands: list[str]) -> dict[str, int]:
@@ -50,8 +51,8 @@ def _samples(ctx: Context) -> dict[str, list[Sample]]:
     branches, prefixes = [], []
     for row in ctx.logs["actions"].rows():
         if row["status"] == "kept" and row["trajectory"] in ctx.trajectories:
-            (window_start, window_end), b, prefix = row["window"], row["frame"], ctx.config.counterfactual_prefix
-            start = window_start if prefix < 0 else max(window_start, b - prefix)  # as write.episodes cuts it
+            (window_start, window_end), b = row["window"], row["frame"]
+            start = counterfactual_start(ctx.config, (window_start, window_end), b)
             acts = [(o, c) for o, c in observed(row["trajectory"], window_start, window_end) if start <= o[1] < b]
             branches += episode_samples([((row["trajectory"], b), row["command"])], [row["instruction"]])
             prefixes += episode_samples(acts, [row["instruction"]])

@@ -11,7 +11,6 @@ import collections
 import hashlib
 import json
 import shutil
-from pathlib import Path
 
 import ml_collections
 import numpy as np
@@ -33,6 +32,13 @@ def val_trajectories(ids: list[str], seed: int, val_fraction: float) -> set[str]
     return set(order[: min(len(ids) - 1, max(1, round(val_fraction * len(ids))))])
 
 
+def counterfactual_start(config: ml_collections.ConfigDict, window: tuple[int, int], branch_frame: int) -> int:
+    """The first observed frame of a counterfactual episode: the window's start, or `counterfactual_prefix`
+    frames before the branch (never before the window)."""
+    prefix = config.counterfactual_prefix
+    return window[0] if prefix < 0 else max(window[0], branch_frame - prefix)
+
+
 def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
     """{trajectory id: its hindsight, counterfactual and atomic episodes}, in row order."""
     config: ml_collections.ConfigDict = ctx.config
@@ -51,8 +57,7 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
         if row["status"] == "kept" and row["trajectory"] in sources:
             window_start, window_end = row["window"]
             b = row["frame"]
-            prefix = config.counterfactual_prefix
-            start = window_start if prefix < 0 else max(window_start, b - prefix)
+            start = counterfactual_start(config, (window_start, window_end), b)
             poses = np.asarray(row["poses"], np.float64)  # [H+1, 3]
             out[row["trajectory"]].append(schema.counterfactual_episode(
                 sources[row["trajectory"]], start=start, branch_frame=b, counterfactual_positions=poses[:, :2],
@@ -64,23 +69,6 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
             out[traj_id].append(schema.atomic_episode(sources[traj_id], start=s.start, end=s.end,
                                                       command=s.command.value))
     return out
-
-
-def canonical_records(folder: Path) -> None:
-    """Rewrites every TFRecord file under `folder` with its examples serialized deterministically.
-
-    TFDS serializes a tf.train.Example with SerializeToString(), whose order of the Example's feature map
-    (upb's hash table) differs from process to process: the same episodes would be other bytes in a resumed
-    run than in an uninterrupted one.
-    """
-    import tensorflow as tf
-
-    for path in sorted(folder.rglob("*.tfrecord-*")):
-        tmp = path.with_name(path.name + ".tmp")
-        with tf.io.TFRecordWriter(str(tmp)) as writer:
-            for record in tf.data.TFRecordDataset(str(path)).as_numpy_iterator():
-                writer.write(tf.train.Example.FromString(record).SerializeToString(deterministic=True))
-        tmp.replace(path)
 
 
 def write(ctx: Context) -> dict[str, int]:
@@ -97,7 +85,6 @@ def write(ctx: Context) -> dict[str, int]:
     schema.write_episodes(scratch, ctx.config.name, {k: v for k, v in splits.items() if v},
                           description="CAST augmentation (cast_jax.augment): hindsight, counterfactual and "
                                       "atomic episodes.")
-    canonical_records(scratch)
     counts = {split: len(eps) for split, eps in splits.items()}
     counts.update(collections.Counter(e.branch.label for eps in splits.values() for e in eps))
     counts = dict(sorted(counts.items()))  # the order a rerun reads back from the file

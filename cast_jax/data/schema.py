@@ -376,7 +376,8 @@ def write_episodes(
 ) -> Path:
     """Writes episodes as an RLDS dataset `data_dir/name/version` readable by `cast_jax.data.rlds`.
 
-    Episode ids must be unique within a split. Returns the dataset directory.
+    Episode ids must be unique within a split. The bytes depend on the episodes alone, not on the process
+    (`canonical_records`). Returns the dataset directory.
     """
     import tensorflow_datasets as tfds
 
@@ -396,4 +397,22 @@ def write_episodes(
         data_dir=str(data_dir),
         description=description or f"CAST-schema navigation episodes (schema {SCHEMA_VERSION}).",
     )
+    canonical_records(Path(builder.data_dir))
     return Path(builder.data_dir)
+
+
+def canonical_records(folder: Path) -> None:
+    """Rewrites every TFRecord file under `folder` with its examples serialized deterministically.
+
+    TFDS serializes a tf.train.Example with SerializeToString(), whose order of the Example's feature map
+    (upb's hash table) differs from process to process: the same episodes would be other bytes when written
+    by another process (e.g. a resumed augmentation run). The sizes, hence dataset_info.json, do not change.
+    """
+    import tensorflow as tf
+
+    for path in sorted(folder.rglob("*.tfrecord-*")):
+        tmp = path.with_name(path.name + ".tmp")
+        with tf.io.TFRecordWriter(str(tmp)) as writer:
+            for record in tf.data.TFRecordDataset(str(path)).as_numpy_iterator():
+                writer.write(tf.train.Example.FromString(record).SerializeToString(deterministic=True))
+        tmp.replace(path)
