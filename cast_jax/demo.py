@@ -34,6 +34,9 @@ AUGMENTED = "augmented"  # the augmentation run's folder
 DATASET = "sim_cast"  # the CAST dataset's name under <augmented>/tfds
 EXPLORED = "sim_explored"  # the unlabeled trajectories as RLDS, under <generated>/tfds
 ATOMIC_VAL_EVERY = 10  # every 10th trajectory is held out of the atomic policy's training
+# Part of every cache key: bump it whenever the world, the explorer or the augmentation changes what steps 1-3
+# produce, so that no run trains on data cached by older code.
+DATA_VERSION = 4
 
 
 def _log(started: float, message: str) -> None:
@@ -43,7 +46,7 @@ def _log(started: float, message: str) -> None:
 def data_root(config: ml_collections.ConfigDict) -> Path:
     """The cache folder of this data: another trajectory count, seed or image size is another folder."""
     d = config.demo
-    key = f"n{d.num_trajectories}_s{config.seed}_px{d.image_size}_a{d.atomic_steps}"
+    key = f"v{DATA_VERSION}_n{d.num_trajectories}_s{config.seed}_px{d.image_size}_a{d.atomic_steps}"
     return Path(config.cache_dir).expanduser() / "demo" / key
 
 
@@ -138,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     config.unlock()
     config.data.data_dir, config.data.datasets, config.tokenizer.train_corpus = str(data_dir), DATASET, str(corpus)
     config.lock()
-    _log(started, f"training {config.num_steps} steps of nav:demo in {workdir}")
+    _log(started, f"training {config.num_steps} steps of {spec or 'nav:demo'} in {workdir}")
     loop.train(config)
     _log(started, "trained; closed-loop evaluation")
 
@@ -152,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     while (out / f"run{n}").exists():
         n += 1
     results = run_evaluation(policy.act, out / f"run{n}", trials=trials, seed=config.seed,
-                             image_size=config.demo.image_size, policy_name=f"nav:demo ({workdir})")
+                             image_size=config.demo.image_size, policy_name=f"{spec or 'nav:demo'} ({workdir})")
     print(text_table(results))
     print("success = the task's detector fired (reached / beside / along) without touching anything else, within "
           "the step budget. For scale (seed 0, 5 trials per task): the privileged planner scores 100%, driving "

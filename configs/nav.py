@@ -6,6 +6,9 @@ Variants (``--config=nav:VARIANT``):
   standard  the paper's "Standard VLA" baseline: hindsight labels only.
   tiny      a tiny random-init model on a small generated stream: seconds per run (tests).
   demo      the end-to-end demo (python -m cast_jax.demo): a small model on the synthetic world.
+  sim       the synthetic world's CPU recipe (the steerability experiment's arms): a PaliGemma-architecture
+            model of about 1.5M parameters at 64 px, 8 px patches, on 300 explored trajectories. Its data is
+            where `python -m cast_jax.demo --config=nav:sim` caches it (which also trains and evaluates).
 """
 
 from __future__ import annotations
@@ -59,7 +62,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         # python -m cast_jax.demo explores, trains the atomic policy and augments on first use; the paths
         # below are where it caches that data for the default demo fields (cast_jax.demo.data_root).
         c.demo = ml_collections.ConfigDict({"num_trajectories": 60, "image_size": 64, "atomic_steps": 800})
-        demo_root = f"{common.DEFAULT_CACHE_DIR}/demo/n60_s0_px64_a800"
+        demo_root = f"{common.DEFAULT_CACHE_DIR}/demo/v4_n60_s0_px64_a800"
         c.data.data_dir = f"{demo_root}/augmented/tfds"
         c.data.datasets = "sim_cast"
         c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 1.0})
@@ -82,4 +85,23 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.optimizer.warmup_steps = 50
         c.metrics.tensorboard = False
         return c
-    raise ValueError(f"configs/nav.py: unknown variant {variant!r}; expected one of: standard, tiny, demo")
+    if variant == "sim":
+        c = get_config("demo")
+        c.demo.num_trajectories = 300
+        sim_root = f"{common.DEFAULT_CACHE_DIR}/demo/v4_n300_s0_px64_a800"
+        c.data.data_dir = f"{sim_root}/augmented/tfds"
+        c.tokenizer.train_corpus = f"{sim_root}/instructions.txt"
+        c.data.branch_weights = ml_collections.ConfigDict(CAST_MIXTURE)
+        # 64 image tokens: a coloured object a few metres away covers a patch or two.
+        c.model.vision.update(image_size=64, patch_size=8, width=128, depth=3, mlp_dim=256, num_heads=4)
+        c.model.text.update(width=128, depth=3, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32)
+        # The chunk's far end first: where it goes is decided before the steps that lead there.
+        c.actions.order = "reverse_step_major"
+        # A turn's far end spreads over many bins, a stop's sits in one: argmax picks the stop (decode.RULES).
+        c.actions.decoding = "median"
+        c.num_steps = 4000
+        c.eval_interval = 1000
+        c.save_interval = 1000
+        c.optimizer.warmup_steps = 100
+        return c
+    raise ValueError(f"configs/nav.py: unknown variant {variant!r}; expected one of: standard, tiny, demo, sim")

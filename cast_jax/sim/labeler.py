@@ -35,19 +35,34 @@ _PRIMITIVES: dict[AtomicCommand, tuple[float, float]] = {
 }
 
 
+# Where counterfactual instructions look (radians of bearing, metres): an object beyond TURN_BEARING is the goal
+# of a turn, one within VEER_BEARING is straight ahead; objects farther than GOAL_RANGE are not named.
+TURN_BEARING = 0.35
+VEER_BEARING = 0.12
+GOAL_RANGE = 6.0
+PASS_RANGE = 3.5  # an object ahead this near can be passed on either side
+ALONG_REACH = 1.5  # a structure's guide this near can be followed
+ALONG_NEAR = 0.6  # ... by going forward when this near sideways, else by veering toward it
+
+
 @dataclasses.dataclass(frozen=True)
 class Counterfactual:
     command: AtomicCommand
     instruction: str
 
 
+def primitive_chunk(command: AtomicCommand, horizon: int = ACTION_HORIZON) -> np.ndarray:
+    """[horizon, 2] the canonical motion for `command` as a chunk: robot-frame per-step deltas in waypoint-spacing
+    units (an arc of constant curvature and speed)."""
+    total_turn, speed = _PRIMITIVES[command]
+    heading = total_turn * (np.arange(horizon) + 0.5) / horizon
+    return speed * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+
+
 def primitive_path(pose: np.ndarray, command: AtomicCommand, spacing: float,
                    horizon: int = ACTION_HORIZON) -> np.ndarray:
     """World positions (horizon, 2) of the canonical motion for `command` from `pose`."""
-    total_turn, speed = _PRIMITIVES[command]
-    heading = total_turn * (np.arange(horizon) + 0.5) / horizon
-    deltas = speed * spacing * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    return geometry.to_world_frame(np.cumsum(deltas, axis=0), pose)
+    return geometry.to_world_frame(np.cumsum(spacing * primitive_chunk(command, horizon), axis=0), pose)
 
 
 class OracleLabeler:
@@ -90,7 +105,7 @@ class OracleLabeler:
             if ref is None:
                 continue
             d = obj.distance(p)
-            if d[-1] <= 0.8 and d[0] - d[-1] >= 1.0:
+            if d[-1] <= detectors.REACH_DISTANCE and d[0] - d[-1] >= 1.0:  # ends where the benchmark says reached
                 labels.append(f"move to {ref}")
             elif obj.id in seen_at_start and d[0] - d[-1] >= 1.0:
                 for side in ("left", "right"):
@@ -102,8 +117,8 @@ class OracleLabeler:
                 if abs(local[1]) > abs(local[0]):  # beside the robot at the closest point
                     labels.append(f"move past {ref} on the {'left' if local[1] > 0 else 'right'}")
         for structure in self.world.structures:
-            if structure.members and detectors.along(self.world, rollout, (structure.id,)):
-                labels.append(f"move along the {structure.name}{self._structure_side(structure, p, start)}")
+            if detectors.along(self.world, rollout, (structure.id,)):
+                labels.append(self._structure_phrase(structure, self._structure_lateral(structure, p, start)))
         turn = float(geometry.wrap_angle(self.yaws[end] - self.yaws[start]))
         travel = geometry.path_length(p)
         if abs(turn) > 1.2:
@@ -114,16 +129,16 @@ class OracleLabeler:
             labels.append("stay where you are")
         return labels
 
-    def _structure_side(self, structure, p: np.ndarray, start: int) -> str:
-        """" on the left" / " on the right" for a wall beside the robot's path, else ""."""
-        if not any(m.startswith("wall") for m in structure.members):
-            return ""
+    def _structure_lateral(self, structure, p: np.ndarray, start: int) -> float:
+        """Where a followed structure lies across the robot's heading (> 0 left): for a wall, its guide at the
+        robot's closest approach; for a corridor (a guide line only), the corridor from the window's start."""
+        guide = np.array(structure.guide)
+        if not structure.members:
+            return float(geometry.to_robot_frame(guide.mean(axis=0), self.pose(start))[1])
         d = self.world.distance_to(structure.id, p)
         i = int(np.argmin(d))
-        guide = np.array(structure.guide)
         nearest = guide[np.argmin(np.linalg.norm(guide - p[i], axis=1))]
-        local = geometry.to_robot_frame(nearest, self.pose(start + i))
-        return f" on the {'left' if local[1] > 0 else 'right'}"
+        return float(geometry.to_robot_frame(nearest, self.pose(start + i))[1])
 
     # -- counterfactuals ----------------------------------------------------------------------
 
@@ -148,23 +163,69 @@ class OracleLabeler:
             path = primitive_path(pose, command, self.scene.waypoint_spacing)
             if self.world.clearance(path).min() < ROBOT_RADIUS:
                 continue  # that motion would collide here
-            out.append(Counterfactual(command, self._phrase(command, visible)))
+            out.append(Counterfactual(command, self._phrase(command, visible, pose)))
         return out
 
-    def _phrase(self, command: AtomicCommand, visible: list) -> str:
+    def _phrase(self, command: AtomicCommand, visible: list, pose: np.ndarray) -> str:
+        """The instruction a command starts, grounded in what is in view, task-level where it can be.
+
+        The paper's VLM answers with instructions a person would give ("turn right at the orange table",
+        "drive along the tables on the left"), not with the command's name: an object on the command's side
+        is the goal of a turn or a veer ("move to the red chair"), an object ahead is passed on the side a veer
+        goes ("move to the left of the pillar") or is the goal of going forward, and a structure running beside
+        the robot is followed ("move along the glass wall on the left"). Only where nothing fits does the
+        instruction fall back to the command itself.
+        """
         def first(condition) -> str | None:
             return next((self.world.reference(o) for o, b, d in visible if condition(b, d)), None)
 
         if command in (AtomicCommand.TURN_LEFT, AtomicCommand.TURN_RIGHT):
             side = 1.0 if command == AtomicCommand.TURN_LEFT else -1.0
-            ref = first(lambda b, d: side * b > 0.35 and d < 6.0)
-            return f"{command.value} toward {ref}" if ref else command.value
+            ref = first(lambda b, d: side * b > TURN_BEARING and d < GOAL_RANGE)
+            return f"move to {ref}" if ref else command.value
         if command in (AtomicCommand.ADJUST_LEFT, AtomicCommand.ADJUST_RIGHT):
-            word = "left" if command == AtomicCommand.ADJUST_LEFT else "right"
-            ref = first(lambda b, d: abs(b) < 0.35 and d < 3.0)
-            return f"veer {word} around {ref}" if ref else f"veer slightly {word}"
+            side, word = (1.0, "left") if command == AtomicCommand.ADJUST_LEFT else (-1.0, "right")
+            ref = first(lambda b, d: VEER_BEARING < side * b <= TURN_BEARING and d < GOAL_RANGE)
+            if ref:
+                return f"move to {ref}"
+            ref = first(lambda b, d: abs(b) <= VEER_BEARING and d < PASS_RANGE)
+            if ref:
+                return f"move to the {word} of {ref}"
+            return self._structure_alongside(pose, lambda lateral: side * lateral > ALONG_NEAR) or \
+                f"veer slightly {word}"
         if command == AtomicCommand.GO_FORWARD:
-            ref = first(lambda b, d: abs(b) < 0.25 and d < 6.0)
-            return f"go forward toward {ref}" if ref else "go straight ahead"
+            ref = first(lambda b, d: abs(b) <= VEER_BEARING and d < GOAL_RANGE)
+            if ref:
+                return f"move to {ref}"
+            return self._structure_alongside(pose, lambda lateral: abs(lateral) <= ALONG_NEAR) or "go straight ahead"
         ref = first(lambda b, d: abs(b) < 0.5 and d < 1.5)
         return f"stop in front of {ref}" if ref else "stop here"
+
+    def _structure_alongside(self, pose: np.ndarray, lateral_ok) -> str | None:
+        """The instruction to follow a structure (with members: walls, windows, a hedge, rows of chairs) whose
+        guide runs roughly along the robot's heading, at least 2 m on ahead, within ALONG_REACH sideways, at a
+        lateral offset (> 0 left, metres) that `lateral_ok` accepts; else None."""
+        for structure in self.world.structures:
+            if not structure.members:
+                continue  # a corridor is entered, not driven beside
+            local = geometry.to_robot_frame(np.array(structure.guide), pose)
+            a, b = local[:-1], local[1:]
+            seg = b - a
+            t = np.clip(np.einsum("ij,ij->i", -a, seg) / np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-9), 0, 1)
+            nearest = a + t[:, None] * seg
+            k = int(np.argmin(np.linalg.norm(nearest, axis=1)))
+            lateral = float(nearest[k, 1])
+            parallel = abs(seg[k, 1]) < 0.5 * abs(seg[k, 0])
+            if (np.hypot(*nearest[k]) <= ALONG_REACH and parallel and local[:, 0].max() >= 2.0
+                    and lateral_ok(lateral)):
+                return self._structure_phrase(structure, lateral)
+        return None
+
+    def _structure_phrase(self, structure, lateral: float) -> str:
+        """"move along the glass wall on the left", "move along the corridor on the right", "move between the
+        rows of chairs": the side of walls and corridors is where they are from the robot (`lateral` > 0 left)."""
+        name = structure.name.split(" on the ")[0]
+        if name.startswith("rows of"):
+            return f"move between the {name}"
+        walls = not structure.members or any(m.startswith("wall") for m in structure.members)
+        return f"move along the {name}" + (f" on the {'left' if lateral > 0 else 'right'}" if walls else "")

@@ -33,6 +33,23 @@ def test_hindsight_along_wall_and_past(room):
     assert "move past the garbage bin on the right" in lab.hindsight(0, 39)
 
 
+def test_hindsight_names_a_corridor_and_rows_as_people_do():
+    from cast_jax.sim.layouts import generate_world
+
+    office = generate_world("office", 0)
+    corridor = office.structure(office.role("corridor_left"))
+    guide = np.array(corridor.guide)
+    entry = guide[0] - 1.5 * (guide[-1] - guide[0]) / np.linalg.norm(guide[-1] - guide[0])
+    positions = np.linspace(entry, guide[-1], 30)
+    heading = np.arctan2(*(guide[-1] - guide[0])[::-1])
+    labels = labeler_for(office, positions, np.full(30, heading)).hindsight(0, 29)
+    assert any(label.startswith("move along the corridor on the ") for label in labels), labels
+    kitchen = generate_world("kitchen", 0)
+    rows = np.array(kitchen.structure(kitchen.role("chair_rows")).guide)
+    labels = labeler_for(kitchen, np.linspace(rows[0], rows[-1], 20), np.zeros(20)).hindsight(0, 19)
+    assert "move between the rows of chairs" in labels
+
+
 def test_hindsight_turn(room):
     t = np.linspace(0, np.pi / 2, 20)
     positions = np.column_stack([2.0 * np.sin(t), 2.0 - 2.0 * np.cos(t)])
@@ -54,9 +71,29 @@ def test_counterfactuals_exclude_executed_and_are_feasible(room):
 
 
 def test_counterfactual_grounding(room):
-    lab = labeler_for(room, np.full((12, 2), [2.0, 0.0]), np.zeros(12))  # bin 3 m ahead, stopped
+    """Task-level instructions, as a person would give them: the object on a command's side is its goal, the
+    object ahead is passed on the side a veer goes, and only where nothing fits is the command named."""
+    lab = labeler_for(room, np.full((12, 2), [2.0, 0.0]), np.zeros(12))  # bin 3 m ahead, chair ahead-left
     phrases = {c.command: c.instruction for c in lab.counterfactuals(0)}
-    assert phrases[AtomicCommand.GO_FORWARD] == "go forward toward the garbage bin"
+    assert phrases == {
+        AtomicCommand.GO_FORWARD: "move to the garbage bin",
+        AtomicCommand.TURN_LEFT: "move to the chair",
+        AtomicCommand.ADJUST_LEFT: "move to the left of the garbage bin",
+        AtomicCommand.ADJUST_RIGHT: "move to the right of the garbage bin",
+        AtomicCommand.TURN_RIGHT: "turn right",
+    }
+
+
+def test_counterfactuals_follow_a_structure_beside_the_robot(room):
+    beside = labeler_for(room, np.full((12, 2), [1.0, -2.0]), np.zeros(12))  # the wall's guide 0.3 m right
+    assert {c.command: c.instruction for c in beside.counterfactuals(0)}[AtomicCommand.GO_FORWARD] == (
+        "move along the white wall on the right")
+    off = labeler_for(room, np.full((12, 2), [1.0, -1.2]), np.zeros(12))  # 1.1 m off it: veer toward it
+    phrases = {c.command: c.instruction for c in off.counterfactuals(0)}
+    assert phrases[AtomicCommand.ADJUST_RIGHT] == "move along the white wall on the right"
+    assert phrases[AtomicCommand.GO_FORWARD] == "go straight ahead"
+    across = labeler_for(room, np.full((12, 2), [1.0, -2.0]), np.full(12, np.pi / 2))  # facing away from it
+    assert "wall" not in " ".join(c.instruction for c in across.counterfactuals(0))
 
 
 def test_labeler_on_generated_data(dataset):
