@@ -114,6 +114,9 @@ def data_fields(c: ml_collections.ConfigDict, *, datasets: str, branch_weights: 
     c.data.train_split = "train"
     c.data.eval_split = "val"
     c.data.normalization = "bounds"  # "none" | "normal" | "bounds" (cast_jax.data.config.Normalization)
+    # Navigation chunks past an episode's last pose: "mask" (no target) | "hold" (stand still, trained like real
+    # steps; cast_jax.data.config.TrajectoryConfig.chunk_end).
+    c.data.chunk_end = "mask"
     c.data.augment = True
     c.data.shuffle_buffer = 50_000
     c.data.num_threads = 8

@@ -48,11 +48,12 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
         if row["status"] == "kept" and row["trajectory"] in sources:
             source = sources[row["trajectory"]]
             start, end = row["start"], row["end"]
-            sl = slice(start, end + 1)
+            sl, tail = slice(start, end + 1), slice(end + 1, end + 1 + config.future_steps)
             out[row["trajectory"]].append(schema.hindsight_episode(
                 f"{row['key']}/hindsight", source.dataset_name, source.images[sl], source.positions[sl],
                 source.yaws[sl], row["kept"], source.waypoint_spacing, file_path=source.file_path,
-                source_episode_id=source.episode_id, source_start=start))
+                source_episode_id=source.episode_id, source_start=start, future_positions=source.positions[tail],
+                future_yaws=source.yaws[tail]))
     for row in ctx.logs["actions"].rows():
         if row["status"] == "kept" and row["trajectory"] in sources:
             window_start, window_end = row["window"]
@@ -67,7 +68,7 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
     for traj_id, segments in ctx.segments.items():
         for s in segments:
             out[traj_id].append(schema.atomic_episode(sources[traj_id], start=s.start, end=s.end,
-                                                      command=s.command.value))
+                                                      command=s.command.value, future=config.future_steps))
     return out
 
 

@@ -83,6 +83,9 @@ class DataSource:
         return self.name + ("/" + "+".join(self.branches) if self.branches else "")
 
 
+CHUNK_ENDS = ("mask", "hold")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrajectoryConfig:
     """Per-episode transforms (run before frames are mixed and shuffled).
@@ -96,6 +99,9 @@ class TrajectoryConfig:
       max_frames_per_episode: keep at most this many (seeded, uniformly chosen) frames of an episode, so
         long episodes do not dominate; None keeps all.
       require_full_chunk: drop frames whose chunk runs past the episode end instead of padding it.
+      chunk_end: what a navigation chunk holds past the episode's last pose. "mask": nothing (the steps carry
+        no target); "hold": the robot stays at its last pose (zero deltas that train like real steps, as
+        GNM-style policies pad), so an episode's end teaches stopping there and no chunk is partial.
     """
 
     horizon: int = 8
@@ -103,10 +109,13 @@ class TrajectoryConfig:
     counterfactual_label_frames: int | None = None
     max_frames_per_episode: int | None = None
     require_full_chunk: bool = False
+    chunk_end: str = "mask"
 
     def __post_init__(self):
         if self.horizon < 1 or self.window < 1:
             raise ValueError(f"horizon and window must be >= 1, got {self.horizon}, {self.window}")
+        if self.chunk_end not in CHUNK_ENDS:
+            raise ValueError(f"chunk_end must be one of {CHUNK_ENDS}, got {self.chunk_end!r}")
 
 
 @dataclasses.dataclass(frozen=True)

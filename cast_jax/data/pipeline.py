@@ -91,6 +91,7 @@ class _Source:
             "horizon": config.trajectory.horizon,
             "counterfactual_label_frames": config.trajectory.counterfactual_label_frames,
             "require_full_chunk": config.trajectory.require_full_chunk,
+            "chunk_end": config.trajectory.chunk_end,
             "allow_short_episodes": self.spec.allow_short_episodes,
             "allow_empty_instruction": self.spec.allow_empty_instruction,
             "atomic_command": self.spec.atomic_command,
@@ -205,8 +206,6 @@ class DataPipeline:
         shuffle = self.train and not full
         seed = _seed(cfg.seed, spec.display_name, self.process_index)  # hosts draw independently
         ds = rlds.read_episodes(source.builder, split, shuffle=shuffle, seed=seed, num_threads=cfg.num_threads)
-        if shuffle:  # repeat here, before numbering episodes: every epoch draws new instructions and frames
-            ds = ds.repeat()
         keep = rlds.branch_filter(spec)
         if keep is not None:
             ds = ds.filter(keep)
@@ -219,6 +218,11 @@ class DataPipeline:
         )
         if not (spec.allow_empty_instruction or spec.atomic_command):  # atomic labels replace instructions
             ds = ds.filter(lambda traj: _has_instruction(traj, source.index, counter))
+        if shuffle:
+            # Repeat after the filters, so a source that keeps no episode of this split ends instead of filtering
+            # forever (a branch absent from a held-out split), and before numbering episodes: every epoch draws
+            # new instructions and frames.
+            ds = ds.repeat()
         return ds.enumerate().map(
             lambda i, traj: (tf.stack([tf.constant(seed, tf.int64), i]), traj)
         )
@@ -226,7 +230,11 @@ class DataPipeline:
     def _targets(self, source: _Source, traj: dict[str, tf.Tensor]) -> tuple[tf.Tensor, tf.Tensor]:
         horizon = self.config.trajectory.horizon
         if source.standardizer.kind == "navigation":
-            return trajectory.navigation_targets(traj["position"], traj["yaw"], traj["waypoint_spacing"], horizon)
+            targets, mask = trajectory.navigation_targets(traj["position"], traj["yaw"], traj["waypoint_spacing"],
+                                                          horizon)
+            if self.config.trajectory.chunk_end == "hold":  # past the last pose the robot stands still
+                targets, mask = tf.where(mask[..., None], targets, 0.0), tf.ones_like(mask)
+            return targets, mask
         return trajectory.per_step_targets(traj["action"], horizon)
 
     # --- statistics --------------------------------------------------------------------------------

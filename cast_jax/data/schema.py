@@ -23,11 +23,14 @@ pipeline) goes through `Episode` and `write_episodes`, so the readers in this pa
       counterfactual_index  i32      which counterfactual of that branch frame, else -1
 
 Branches:
-  * hindsight: original frames (all observed) + a list of instructions (possibly empty).
+  * hindsight: original frames (observed) + a list of instructions (possibly empty), optionally followed
+    by up to H unobserved future poses of the source (no images): a window cut from a longer trajectory
+    keeps where the robot went next, so its last frames' chunks are real motion, not padding.
   * counterfactual: the original prefix up to and including the branch frame b, followed by the H
     atomic-policy poses after b. The counterfactual is given as H+1 poses, the first being the pose at
     b; steps after b have is_observed False and no image. One instruction.
-  * atomic: a segment of an original episode, all observed; its only instruction is the atomic label.
+  * atomic: a segment of an original episode (observed, with the same optional future tail); its only
+    instruction is the atomic label.
 
 There are no placeholder images and no zero-delta tricks: a reader decides which frames train from
 `is_observed` and `branch_index` alone (see `cast_jax.data.trajectory.train_frame_mask`).
@@ -196,8 +199,10 @@ class Episode:
                     f"{where}: a counterfactual needs one instruction, an atomic command and a counterfactual index"
                 )
         else:
-            if not observed.all():
-                raise ValueError(f"{where}, field is_observed: {self.branch.label} episodes are fully observed")
+            k = int(np.argmin(observed)) if not observed.all() else n
+            if k == 0 or observed[k:].any():
+                raise ValueError(f"{where}, field is_observed: {self.branch.label} episodes are observed on a prefix "
+                                 "(at least one frame), then only future poses may follow")
             if self.branch_index != -1:
                 raise ValueError(f"{where}, field branch_index: only counterfactual episodes have a branch frame")
         if self.branch is Branch.ATOMIC and (not self.atomic_command or self.instructions != (self.atomic_command,)):
@@ -252,16 +257,22 @@ def hindsight_episode(
     file_path: str = "",
     source_episode_id: str = "",
     source_start: int = 0,
+    future_positions: np.ndarray | None = None,
+    future_yaws: np.ndarray | None = None,
 ) -> Episode:
-    """Original frames (all observed) with a (possibly empty) list of instructions."""
+    """Original frames (all observed) with a (possibly empty) list of instructions; `future_positions` [F, 2]
+    and `future_yaws` [F] are the source's poses after the last frame, kept as unobserved steps."""
+    future_positions = np.zeros((0, 2)) if future_positions is None else np.asarray(future_positions, np.float64)
+    future_yaws = np.zeros(0) if future_yaws is None else np.asarray(future_yaws, np.float64).reshape(-1)
+    n, f = len(images), len(future_positions)
     return Episode(
         episode_id=episode_id,
         dataset_name=dataset_name,
         branch=Branch.HINDSIGHT,
-        images=list(images),
-        positions=positions,
-        yaws=yaws,
-        observed=np.ones(len(images), bool),
+        images=[*images, *([b""] * f)],
+        positions=np.concatenate([np.asarray(positions, np.float64).reshape(-1, 2), future_positions]),
+        yaws=np.concatenate([np.asarray(yaws, np.float64).reshape(-1), future_yaws]),
+        observed=np.arange(n + f) < n,
         instructions=tuple(instructions),
         waypoint_spacing=waypoint_spacing,
         file_path=file_path,
@@ -343,20 +354,25 @@ def counterfactual_episode(
     )
 
 
-def atomic_episode(source: Episode, *, start: int, end: int, command: str, episode_id: str | None = None) -> Episode:
-    """Frames `source[start : end + 1]` (end inclusive) labeled with their atomic command."""
+def atomic_episode(source: Episode, *, start: int, end: int, command: str, episode_id: str | None = None,
+                   future: int = 0) -> Episode:
+    """Frames `source[start : end + 1]` (end inclusive) labeled with their atomic command, followed by up to
+    `future` of the source's later poses as unobserved steps."""
     where = f"dataset {source.dataset_name!r}, episode {source.episode_id!r}"
-    if not 0 <= start <= end < len(source):
-        raise ValueError(f"{where}: need 0 <= start <= end < {len(source)}, got {start}, {end}")
-    sl = slice(start, end + 1)
+    if not 0 <= start <= end < len(source) or future < 0:
+        raise ValueError(f"{where}: need 0 <= start <= end < {len(source)} and future >= 0, got {start}, {end}, "
+                         f"{future}")
+    stop = min(end + 1 + future, len(source))
+    sl = slice(start, stop)
+    n = end + 1 - start
     return Episode(
         episode_id=episode_id or f"{source.episode_id}/atomic{start}-{end}",
         dataset_name=source.dataset_name,
         branch=Branch.ATOMIC,
-        images=list(source.images[sl]),
+        images=[*source.images[start: end + 1], *([b""] * (stop - end - 1))],
         positions=source.positions[sl],
         yaws=source.yaws[sl],
-        observed=np.ones(end + 1 - start, bool),
+        observed=np.arange(stop - start) < n,
         instructions=(command,),
         waypoint_spacing=source.waypoint_spacing,
         file_path=source.file_path,

@@ -124,6 +124,10 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
         if len(meta["data_state"]) != jax.process_count():
             raise ConfigError(f"{config.workdir}: checkpoint {latest} was written by {len(meta['data_state'])} "
                               f"processes, this run has {jax.process_count()}; the data streams cannot be resumed")
+        if latest >= config.num_steps:  # finished: nothing to train, so no data stream to rebuild or restore
+            manager.close()
+            log(f"{config.workdir} is trained to step {latest} (num_steps {config.num_steps}): nothing to do")
+            return {"step": int(latest), "preempted": False, "metrics": {}}
     task = build_task(config, metadata)
     # The task checks that its data and weights exist first: on a fresh machine that is what to fix first.
     stream = task.train_stream(jax.process_index(), jax.process_count())

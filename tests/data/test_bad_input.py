@@ -167,6 +167,20 @@ def test_schema_rejects_inconsistent_episodes():
                                       atomic_command="turn left", counterfactual_index=0)
     with pytest.raises(ValueError, match="atomic_command: 'spin' is not one of"):
         schema.atomic_episode(ep, start=0, end=5, command="spin")
+    with pytest.raises(ValueError, match="observed on a prefix"):  # an observed frame after a future pose
+        schema.Episode("x", "sim_office", "hindsight", [*ep.images[:3], b"", ep.images[4]], ep.positions[:5],
+                       ep.yaws[:5], [True, True, True, False, True], (), 0.2)
+
+
+def test_windows_keep_the_sources_future_poses_unobserved():
+    ep = testing.tagged_episode("sim_office", "e", 0, 10)
+    window = schema.hindsight_episode("w", "sim_office", ep.images[2:5], ep.positions[2:5], ep.yaws[2:5], ("a",), 0.2,
+                                      future_positions=ep.positions[5:8], future_yaws=ep.yaws[5:8])
+    assert window.observed.tolist() == [True] * 3 + [False] * 3 and window.images[3:] == [b""] * 3
+    np.testing.assert_array_equal(window.positions, ep.positions[2:8])
+    segment = schema.atomic_episode(ep, start=6, end=7, command="go forward", future=8)  # the source ends first
+    assert segment.observed.tolist() == [True, True, False, False]
+    np.testing.assert_array_equal(segment.positions, ep.positions[6:10])
 
 
 def test_tokenizer_must_match_the_chunks(branch_data, tmp_path, spm_model_path):

@@ -225,3 +225,56 @@ def test_bridge_standardize(tmp_path, spm_model_path):
         normal = (want[:, :6] - stats.mean[:6]) / stats.std[:6]
         np.testing.assert_allclose(batch["actions"][i][m][:, :6], normal, atol=1e-4)
     assert len(batch["image"]) == sum(10 + k for k in range(4))
+
+
+def test_a_branch_absent_from_a_split_is_skipped_not_waited_for(branch_data, tmp_path):
+    """Held-out batches are drawn like training ones (repeated, mixed); a split without one of the mixture's
+    branches (a small val split with no counterfactual episode) yields the other branches instead of
+    filtering an endless repeat for a match."""
+    import threading
+
+    from cast_jax.data import schema
+
+    root = tmp_path / "data"
+    hindsight = list(branch_data.sources.values())
+    schema.write_episodes(root, "cast_sim", {"train": [*hindsight[:4], *branch_data.counterfactuals],
+                                             "val": hindsight[4:]})
+    sources = [cast_source(root, branches=(b,), stats_group="g") for b in ("hindsight", "counterfactual")]
+    stats = DataPipeline(pipeline_config(sources, tmp_path)).statistics
+    held_out = [dataclasses.replace(s, split="val") for s in sources]
+    pipeline = DataPipeline(pipeline_config(held_out, tmp_path), statistics=stats)
+    found: list = []
+    reader = threading.Thread(target=lambda: found.extend(next(pipeline) for _ in range(3)), daemon=True)
+    reader.start()
+    reader.join(timeout=120)
+    assert len(found) == 3, "the held-out stream waited for a branch the split does not have"
+    assert all((batch["dataset_id"] == 0).all() for batch in found)
+
+
+def test_held_chunk_ends_stand_still_and_train(gnm_data, tmp_path, spm_model_path):
+    """chunk_end="hold": past an episode's last pose the robot stays put, so every step of every chunk is a
+    zero-delta target with loss (the last frame's chunk is all zeros: stop), and the real steps are unchanged."""
+    from cast_jax.data.config import TrajectoryConfig
+
+    src = DataSource(name="gnm", data_dir=str(gnm_data.data_dir), split="train", allow_empty_instruction=True)
+    spec = token_spec(spm_model_path)
+    held = DataPipeline(pipeline_config([src], tmp_path, trajectory=TrajectoryConfig(horizon=H, chunk_end="hold")),
+                        tokenizer=spec, train=False, metadata=True)
+    batch = concat(all_batches(held))
+    expected_frames = sum(len(t.positions) for t in gnm_data.truth.values()
+                          if t.episode_id in {e.decode() for e in batch["episode_id"]})
+    assert len(batch["image"]) == expected_frames  # the last frame of each episode trains too
+    assert batch["action_mask"].all()
+    last_seen = 0
+    for i in range(len(batch["image"])):
+        truth = gnm_data.truth[batch["episode_id"][i].decode()]
+        t = int(batch["frame_index"][i])
+        want, mask = hand_targets(truth.positions, truth.yaws, t, H, 0.25 if truth.dataset_name == "recon" else 0.2)
+        np.testing.assert_allclose(batch["actions"][i][mask], want[mask], atol=1e-4)
+        assert (batch["actions"][i][~mask] == 0).all()
+        last_seen += int(t == len(truth.positions) - 1)
+        first = int(np.argmax(batch["mask_ar"][i]))
+        assert batch["loss_mask"][i, first: first + 2 * H + 1].all()  # every action token and EOS
+    assert last_seen == len({e.decode() for e in batch["episode_id"]})
+    with pytest.raises(ValueError, match="chunk_end must be one of"):
+        TrajectoryConfig(chunk_end="repeat")

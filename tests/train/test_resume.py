@@ -64,3 +64,24 @@ def test_sigterm_saves_a_complete_checkpoint_and_exits(reference_run, session_di
     assert saved < REFERENCE_STEPS and _latest_step(workdir, session_dirs) == saved == max(losses(workdir))
     assert run_train(args, env, log) == 0
     assert losses(workdir) == losses(reference_run)
+
+
+def test_a_finished_run_does_nothing(reference_run, session_dirs, tmp_path, monkeypatch):
+    """Rerunning a run that reached num_steps returns at once: no data stream is built or restored (a stream
+    saved by another version of the input pipeline could not be), and nothing is written."""
+    import shutil
+
+    from cast_jax.tasks import vla
+    from cast_jax.train import loop
+
+    workdir = tmp_path / "run"
+    shutil.copytree(reference_run, workdir)
+    before = {p: p.stat().st_mtime_ns for p in workdir.rglob("*") if p.is_file()}
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished run built its training stream")
+
+    monkeypatch.setattr(vla.VLATask, "train_stream", refuse)
+    summary = loop.train(tiny_config(workdir, session_dirs["cache"]))
+    assert summary == {"step": REFERENCE_STEPS, "preempted": False, "metrics": {}}
+    assert {p: p.stat().st_mtime_ns for p in workdir.rglob("*") if p.is_file()} == before
