@@ -1,11 +1,13 @@
 """Closed-loop steerability benchmark in the synthetic worlds.
 
     python -m cast_jax.evaluate --policy=NAME_OR_CHECKPOINT --out=DIR [--tasks=...] [--trials=K]
-        [--seed=S]
+        [--seed=S] [--decoding=argmax|median]
 
 NAME is a built-in policy (oracle, forward, random); a directory is a trained checkpoint, loaded
-with `cast_jax.policies.load`. Writes DIR/results.json, DIR/results.md and DIR/maps/<task>.png and
-prints the success table.
+with `cast_jax.policies.load`; `hierarchical:ATOMIC_WORKDIR` is the paper's pi_a + planning baseline,
+the atomic policy of that atomic-policy run driven by a privileged command chooser
+(`cast_jax.policies.HierarchicalPolicy`). Writes DIR/results.json, DIR/results.md and
+DIR/maps/<task>.png and prints the success table.
 """
 
 from __future__ import annotations
@@ -30,19 +32,29 @@ class UnknownPolicyError(InputError, ValueError):
     """--policy is neither a built-in policy's name nor a checkpoint folder."""
 
 
-def resolve_policy(name_or_path: str) -> ActFn:
-    """A built-in policy by name, or a checkpoint directory's policy as a callable."""
+HIERARCHICAL = "hierarchical:"  # --policy=hierarchical:ATOMIC_WORKDIR
+
+
+def resolve_policy(name_or_path: str, decoding: str | None = None) -> ActFn:
+    """A built-in policy by name, `hierarchical:ATOMIC_WORKDIR`, or a checkpoint directory's policy as a callable;
+    `decoding` overrides a VLA checkpoint's decoding rule (cast_jax.models.decode.RULES)."""
     if name_or_path in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[name_or_path]()
+    if name_or_path.startswith(HIERARCHICAL):
+        return _hierarchical(name_or_path[len(HIERARCHICAL):])
     path = Path(name_or_path)
     if not path.is_dir():
         found = "a file, not a checkpoint folder" if path.exists() else "no such checkpoint folder"
         raise UnknownPolicyError(
-            f"unknown policy {name_or_path!r}: not a built-in policy ({', '.join(BUILTIN_POLICIES)}) and {found}"
+            f"unknown policy {name_or_path!r}: not a built-in policy ({', '.join(BUILTIN_POLICIES)}), not "
+            f"{HIERARCHICAL}ATOMIC_WORKDIR, and {found}"
         )
     from cast_jax import policies  # deferred: loading a run imports the model stack
+    from cast_jax.models.decode import RULES
 
-    loaded = policies.load(path)
+    if decoding is not None and decoding not in RULES:
+        raise cli.UsageError(f"--decoding={decoding}: unknown rule; expected one of {', '.join(RULES)}")
+    loaded = policies.load(path, **({"decoding": decoding} if decoding else {}))
 
     def act(image: np.ndarray, instruction: str) -> np.ndarray:
         return loaded.act(image, instruction)
@@ -50,10 +62,28 @@ def resolve_policy(name_or_path: str) -> ActFn:
     return act
 
 
+def _hierarchical(workdir: str) -> ActFn:
+    """The pi_a + planning baseline on the atomic-policy run in `workdir`."""
+    usage = "--policy=hierarchical:ATOMIC_WORKDIR takes the workdir of an atomic-policy run (--config=atomic)"
+    if not workdir:
+        raise UnknownPolicyError(f"{usage}; no workdir given")
+    path = Path(workdir)
+    if not path.is_dir():
+        found = "a file, not a folder" if path.exists() else "no such folder"
+        raise UnknownPolicyError(f"{usage}; {workdir!r} is {found}")
+    from cast_jax.policies import HierarchicalPolicy, RunNotFoundError  # deferred: the model stack
+
+    try:
+        return HierarchicalPolicy.load(str(path))
+    except RunNotFoundError as err:  # no checkpoint there, or another kind of run
+        raise RunNotFoundError(f"{usage}: {err}") from err
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy", required=True,
-                        help=f"{' | '.join(BUILTIN_POLICIES)} or a checkpoint directory")
+                        help=f"{' | '.join(BUILTIN_POLICIES)}, a checkpoint directory, or "
+                             "hierarchical:ATOMIC_WORKDIR (pi_a + planning)")
     parser.add_argument("--out", required=True, help="new or empty output folder")
     parser.add_argument("--tasks", default=None,
                         help="comma-separated task names, world kinds or categories (default: all)")
@@ -62,13 +92,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--image_size", type=int, default=128)
     parser.add_argument("--max_speed", type=float, default=ControllerConfig.max_speed)
     parser.add_argument("--max_turn_rate", type=float, default=ControllerConfig.max_turn_rate)
+    parser.add_argument("--decoding", default=None,
+                        help="a VLA checkpoint's bin decoding rule (argmax | median), instead of its training one")
     args = parser.parse_args(argv)
-    policy = resolve_policy(args.policy)
+    policy = resolve_policy(args.policy, args.decoding)
     results = run_evaluation(
         policy, args.out, tasks=args.tasks.split(",") if args.tasks else None,
         trials=args.trials, seed=args.seed, image_size=args.image_size,
         controller=ControllerConfig(max_speed=args.max_speed, max_turn_rate=args.max_turn_rate),
-        policy_name=args.policy,
+        policy_name=args.policy + (f" (decoding {args.decoding})" if args.decoding else ""),
     )
     print(report.text_table(results))
     print(f"results written to {args.out}")

@@ -30,6 +30,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     # The CAST pipeline: atomic-policy sampling, oracle/VLM labels from sim, configs loaded like the trainer's.
     ("augmentation", ["cast_jax.augment"]),
     ("entry points", ["cast_jax.demo", "cast_jax.evaluate", "cast_jax.export_hf", "cast_jax.convert"]),
+    ("experiments", ["cast_jax.experiments"]),  # whole runs of the system (explore -> ... -> evaluate) and their report
 ]
 
 

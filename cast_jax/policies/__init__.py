@@ -6,6 +6,7 @@ builds the policy the run's metadata names. Preprocessing is the training prepro
 
     policy = cast_jax.policies.load("runs/nav")          # a VLAPolicy: act(image, instruction) -> [H, D]
     atomic = cast_jax.policies.load("runs/atomic")       # an AtomicPolicy: sample(images, commands, seed)
+    hier = cast_jax.policies.HierarchicalPolicy.load("runs/atomic")  # pi_a + planning, a benchmark policy
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from etils import epath
 
 from cast_jax.policies.atomic import AtomicPolicy, chunk_to_poses
 from cast_jax.policies.checkpoint import RunCheckpoint, RunNotFoundError, open_run
+from cast_jax.policies.hierarchical import CommandOracle, HierarchicalPolicy
 from cast_jax.policies.vla import VLAPolicy
 
 
@@ -45,5 +47,5 @@ def load(workdir: str | epath.PathLike, step: int | None = None, **kwargs) -> VL
     return cls.from_metadata(run.metadata, run.restore_params(cls.abstract_params(run.metadata)), **kwargs)
 
 
-__all__ = ["AtomicPolicy", "Policy", "RunCheckpoint", "RunNotFoundError", "VLAPolicy", "chunk_to_poses", "load",
-           "open_run"]
+__all__ = ["AtomicPolicy", "CommandOracle", "HierarchicalPolicy", "Policy", "RunCheckpoint", "RunNotFoundError",
+           "VLAPolicy", "chunk_to_poses", "load", "open_run"]

@@ -35,7 +35,10 @@ def action_tokens(model: PaliGemma, params: Any, batch: VLABatch, action: BinAct
 class VLAPolicy:
     """`act(image, instruction)` -> the un-normalized chunk [H, D] (waypoint-spacing units for navigation)."""
 
-    def __init__(self, metadata: dict[str, Any], params: Any, dataset: str | None = None):
+    def __init__(self, metadata: dict[str, Any], params: Any, dataset: str | None = None,
+                 decoding: str | None = None):
+        """`dataset`: which training dataset's action normalization to use (default: the first); `decoding`: a
+        rule of cast_jax.models.decode.RULES overriding the one the run was trained with."""
         self.model_config = PaliGemmaConfig.from_dict(metadata["model"])
         self.model = PaliGemma(self.model_config)
         self.tokenizer = TokenizerSpec.from_metadata(metadata["tokenizer"])
@@ -48,7 +51,10 @@ class VLAPolicy:
         if dataset is not None and dataset not in self.normalizations:
             raise ValueError(f"unknown dataset {dataset!r}; this model knows {names}")
         self.normalization = self.normalizations[dataset or names[0]]
-        self.decoding = metadata.get("decoding", "argmax")  # runs from before the field decoded by argmax
+        # Runs from before the field decoded by argmax.
+        self.decoding = decoding or metadata.get("decoding", "argmax")
+        if self.decoding not in decode.RULES:
+            raise ValueError(f"unknown decoding rule {self.decoding!r}; expected one of {sorted(decode.RULES)}")
         self._generate = jax.jit(lambda p, b: action_tokens(self.model, p, b, self.tokenizer.action, self.decoding))
 
     @staticmethod

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 from collections.abc import Sequence
@@ -16,7 +17,7 @@ from cast_jax.sim.constants import ACTION_HORIZON, IMAGE_SIZE, ROBOT_RADIUS, WAY
 from cast_jax.sim.controller import ControllerConfig, PDController, integrate_unicycle
 from cast_jax.sim.detectors import Rollout
 from cast_jax.sim.files import prepare_output_dir
-from cast_jax.sim.policies import ActFn, TrialStart
+from cast_jax.sim.policies import ActFn, TrialStart, policy_context
 from cast_jax.sim.render import Renderer
 from cast_jax.sim.tasks import CATEGORIES, BenchmarkTask, build_benchmark_task, select_tasks
 from cast_jax.sim.trial import Trial
@@ -55,13 +56,44 @@ def start_poses(task: BenchmarkTask, trials: int, seed: int) -> list[np.ndarray]
     return poses
 
 
+class FrameHistory:
+    """The last `context` frames of a trial as a policy with context frames takes them (see `policies`).
+
+    `add(frame)` then `window()` -> (frames uint8 (context, S, S, 3) oldest first, the current last;
+    mask bool (context,), False for frames before the trial's first, which are copies of the first).
+    """
+
+    def __init__(self, context: int) -> None:
+        self.context = context
+        self._frames: collections.deque[np.ndarray] = collections.deque(maxlen=context)
+        self._first: np.ndarray | None = None
+
+    def add(self, frame: np.ndarray) -> None:
+        if self._first is None:
+            self._first = frame
+        self._frames.append(frame)
+
+    def window(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._first is None:
+            raise ValueError("no frame yet")
+        missing = self.context - len(self._frames)
+        frames = np.stack([self._first] * missing + list(self._frames))
+        return frames, np.arange(self.context) >= missing
+
+
 def run_trial(
     policy: ActFn, task: BenchmarkTask, start: np.ndarray, seed: int, renderer: Renderer,
     controller: ControllerConfig | None = None, horizon: int = ACTION_HORIZON,
 ) -> Trial:
-    """Roll `policy` out on `task` from `start` until it stops, touches something or times out."""
+    """Roll `policy` out on `task` from `start` until it stops, touches something or times out.
+
+    A policy with `context` C > 1 gets the trial's last C frames and their mask at every call
+    (`policies` module docstring); others get the current frame alone.
+    """
     world, controller = task.world, controller or ControllerConfig()
     pd = PDController(controller)
+    context = policy_context(policy)
+    history = FrameHistory(context) if context > 1 else None
     if hasattr(policy, "reset"):
         policy.reset(TrialStart(task, np.array(start), seed))
     pose, poses, collided, stopped = np.array(start, dtype=np.float64), [np.array(start)], None, False
@@ -69,7 +101,13 @@ def run_trial(
         image = renderer.render(pose)
         if hasattr(policy, "observe_pose"):
             policy.observe_pose(pose.copy())
-        chunk = check_chunk(policy(image, task.instruction), horizon, f"{task.name} step {step}")
+        if history is None:
+            output = policy(image, task.instruction)
+        else:
+            history.add(image)
+            frames, mask = history.window()
+            output = policy(frames, task.instruction, image_mask=mask)
+        chunk = check_chunk(output, horizon, f"{task.name} step {step}")
         speed, turn = pd.command(chunk, WAYPOINT_SPACING)
         path = integrate_unicycle(pose, speed, turn, controller.dt, controller.substeps)
         contacts = world.collisions(path[:, :2])
@@ -101,7 +139,9 @@ def run_evaluation(
     """Run the steerability benchmark and return (and, with `out_dir`, write) the results.
 
     Args:
-        policy: (image uint8 (S, S, 3), instruction) -> (horizon, 2) chunk; see `policies`.
+        policy: (image uint8 (S, S, 3), instruction) -> (horizon, 2) chunk; with a `context`
+            attribute C > 1, (frames uint8 (C, S, S, 3), instruction, image_mask=bool (C,)) ->
+            chunk; see `policies`.
         out_dir: new or empty folder for results.json, results.md and maps/<task>.png; None
             writes nothing.
         tasks: selectors (task names, world kinds, categories); None runs all 27 tasks.

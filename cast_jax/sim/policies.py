@@ -4,6 +4,15 @@ A policy is any callable (image uint8 (H, W, 3), instruction) -> action chunk (h
 per-step (dx, dy) deltas in the robot frame, divided by the waypoint spacing. Two optional hooks:
 `reset(trial)` before each trial, and, for privileged policies only, `observe_pose(pose)` before
 each call. Learned policies must use neither; the oracle uses both.
+
+Context frames: a policy with an integer attribute `context` = C > 1 (`policy_context`; default 1)
+is called as `policy(frames, instruction, image_mask=mask)` instead, with `frames` uint8 (C, H, W, 3)
+the trial's last C rendered frames, oldest first and the current one last, and `mask` bool (C,),
+False for the frames before the trial's first: those do not exist and are filled with copies of the
+first frame. This is what the atomic policy sees in training and in the augmentation pipeline
+(cast_jax.data.trajectory.observation_window masks frames before an episode's start; the model hides
+masked frames from attention; cast_jax.augment.stages.observation repeats the first frame under a
+False mask), so pass the mask on as `AtomicPolicy.sample`'s `image_mask`.
 """
 
 from __future__ import annotations
@@ -18,7 +27,16 @@ from cast_jax.sim.constants import ACTION_HORIZON, WAYPOINT_SPACING
 from cast_jax.sim.planner import Planner, path_ahead
 from cast_jax.sim.tasks import BenchmarkTask
 
-ActFn = Callable[[np.ndarray, str], np.ndarray]  # (image, instruction) -> action chunk
+ActFn = Callable[..., np.ndarray]  # (image, instruction) -> action chunk; see the module docstring for context
+
+
+def policy_context(policy: object) -> int:
+    """How many frames a policy takes per call: its `context` attribute (>= 1), 1 when it has none."""
+    context = getattr(policy, "context", 1)
+    if isinstance(context, bool) or not isinstance(context, int | np.integer) or context < 1:
+        raise ValueError(f"policy.context must be an int >= 1 (frames per call, the current one included), "
+                         f"got {context!r}")
+    return int(context)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,9 +79,13 @@ class OraclePolicy:
     def observe_pose(self, pose: np.ndarray) -> None:
         self._pose = np.asarray(pose, dtype=np.float64)
 
+    def distance_to_goal(self) -> float:
+        """Metres from the last observed pose to the end of the planned route (the task's goal)."""
+        return float(np.linalg.norm(self._path[-1] - self._pose[:2]))
+
     def __call__(self, image: np.ndarray, instruction: str) -> np.ndarray:
         position = self._pose[:2]
-        if np.linalg.norm(self._path[-1] - position) < 0.1:
+        if self.distance_to_goal() < 0.1:
             return np.zeros((self.horizon, 2))
         if np.min(np.linalg.norm(self._path[self._progress:] - position, axis=1)) > self.replan_distance:
             self._plan(self._pose)

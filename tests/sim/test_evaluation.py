@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from cast_jax import evaluate
-from cast_jax.sim.evaluation import STOP_STEPS, PolicyOutputError, run_evaluation
-from cast_jax.sim.policies import ForwardPolicy, OraclePolicy, RandomPolicy
+from cast_jax.sim.evaluation import STOP_STEPS, PolicyOutputError, run_evaluation, run_trial, start_poses
+from cast_jax.sim.policies import ForwardPolicy, OraclePolicy, RandomPolicy, TrialStart
+from cast_jax.sim.render import Renderer
 from cast_jax.sim.tasks import CATEGORIES, TASKS, build_benchmark_task, select_tasks
 
 FAST = ["office/chair", "kitchen/left_of_pillar", "park/hedge"]
@@ -72,6 +73,87 @@ def test_policy_sees_image_and_instruction():
     assert seen[0][:2] == ((48, 48, 3), np.uint8)
     assert seen[0][2].startswith("move to the ") and seen[0][2].endswith(" bench")
     assert len(seen) == STOP_STEPS  # a robot that never moves has stopped after STOP_STEPS
+
+
+class RecordingContextPolicy:
+    """Takes `context` frames; records every call's frames, mask and instruction; drives a gentle arc."""
+
+    def __init__(self, context: int, steps: int = 10):
+        self.context, self.steps, self.calls, self.resets = context, steps, [], 0
+
+    def reset(self, trial: TrialStart) -> None:
+        self.resets += 1
+        self.calls = []
+
+    def __call__(self, frames, instruction, image_mask):
+        self.calls.append((np.array(frames), np.array(image_mask), instruction))
+        if len(self.calls) > self.steps:
+            return np.zeros((8, 2))
+        heading = 0.1 * (np.arange(8) + 0.5)
+        return np.stack([np.cos(heading), np.sin(heading)], -1)
+
+
+@pytest.mark.parametrize("context", [2, 3, 5])
+def test_a_context_policy_gets_the_last_frames_oldest_first(context):
+    task = build_benchmark_task("office/chair", 0)
+    renderer = Renderer(task.world, 32)
+    policy = RecordingContextPolicy(context)
+    trial = run_trial(policy, task, start_poses(task, 1, 0)[0], seed=1, renderer=renderer)
+    assert policy.resets == 1 and len(policy.calls) == len(trial.poses) - 1 > policy.steps
+    for k, (frames, mask, instruction) in enumerate(policy.calls):
+        assert frames.shape == (context, 32, 32, 3) and frames.dtype == np.uint8
+        assert mask.shape == (context,) and mask.dtype == bool and instruction == task.instruction
+        # Call k sees the frames of poses k-C+1..k (poses[k] is where the robot was at call k); the
+        # ones before the trial's first are copies of the first frame under a False mask.
+        for j, index in enumerate(range(k - context + 1, k + 1)):
+            np.testing.assert_array_equal(frames[j], renderer.render(trial.poses[max(index, 0)]))
+            assert mask[j] == (index >= 0)
+    assert not (policy.calls[1][0][-1] == policy.calls[1][0][-2]).all()  # the robot moved: frames differ
+    first, second = policy.calls[0][1], policy.calls[1][1]
+    assert first.tolist() == [False] * (context - 1) + [True]
+    assert second.tolist() == [False] * (context - 2) + [True, True]
+    assert all(mask.all() for _, mask, _ in policy.calls[context - 1:])
+
+
+def test_a_context_policy_starts_every_trial_afresh():
+    seen = []
+
+    class StandStill:  # no reset hook: the runner alone restarts the history
+        context = 3
+
+        def __call__(self, frames, instruction, image_mask):
+            seen.append(image_mask.tolist())
+            return np.zeros((8, 2))
+
+    run_evaluation(StandStill(), None, tasks=["park/bench"], trials=2, image_size=16, progress=False)
+    one_trial = [[False, False, True], [False, True, True]] + [[True, True, True]] * (STOP_STEPS - 2)
+    assert seen == one_trial * 2
+
+
+def test_context_one_and_no_context_are_the_single_frame_interface():
+    shapes = []
+
+    class One:
+        context = 1
+
+        def __call__(self, image, instruction):
+            shapes.append(image.shape)
+            return np.zeros((8, 2))
+
+    run_evaluation(One(), None, tasks=["park/bench"], trials=1, image_size=24, progress=False)
+    assert shapes == [(24, 24, 3)] * STOP_STEPS
+
+
+@pytest.mark.parametrize("context", [0, -1, 2.0, "3", True])
+def test_a_bad_context_is_a_clear_error(context):
+    class Bad:
+        def __call__(self, image, instruction):
+            return np.zeros((8, 2))
+
+    bad = Bad()
+    bad.context = context
+    with pytest.raises(ValueError, match=r"policy.context must be an int >= 1"):
+        run_evaluation(bad, None, tasks=["park/bench"], trials=1, image_size=16, progress=False)
 
 
 def test_bad_input_errors(tmp_path):

@@ -68,6 +68,21 @@ def test_evaluator_loads_a_workdir(reference_run, policy):
     np.testing.assert_array_equal(act(image, "go forward"), policy.act(image, "go forward"))
 
 
+def test_the_evaluator_can_override_the_decoding_rule(reference_run):
+    from cast_jax import cli, policies
+    from cast_jax.evaluate import resolve_policy
+
+    image = _images()[0]
+    median = policies.load(str(reference_run), decoding="median")
+    assert median.decoding == "median"
+    np.testing.assert_array_equal(resolve_policy(str(reference_run), "median")(image, "go forward"),
+                                  median.act(image, "go forward"))
+    with pytest.raises(cli.UsageError, match=r"--decoding=mean: unknown rule; expected one of argmax, median"):
+        resolve_policy(str(reference_run), "mean")
+    with pytest.raises(ValueError, match="unknown decoding rule 'mean'"):
+        policies.load(str(reference_run), decoding="mean")
+
+
 @pytest.mark.parametrize("instruction", INSTRUCTIONS)
 def test_prompts_use_the_training_layout(policy, instruction):
     assert instruction in synthetic.INSTRUCTIONS

@@ -1,0 +1,78 @@
+"""The experiment's sizes, in one place: how much data, how long each model trains, how it is evaluated.
+
+    tiny  the end-to-end test: 9 trajectories at 32 px, a 2-step atomic policy, 10 VLA steps of nav:demo's
+          small model at batch 8 (one validation batch at the end, for the diagnostics), 1 trial on 3 tasks
+          (one per category). Checks the plumbing, not CAST.
+    demo  python -m cast_jax.demo's sizes: 60 trajectories at 64 px, an 800-step atomic policy, nav:demo
+          (1,500 steps at batch 32), 2 trials on all 27 tasks.
+    sim   the synthetic-world experiment proper: the nav:sim variant of configs/nav.py with its own steps
+          and batch, 5 trials on all 27 tasks. Its config is read only when this scale is asked for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import ml_collections
+
+from cast_jax.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class Scale:
+    name: str
+    num_trajectories: int  # explorer trajectories per seed
+    image_size: int  # generated frames (and the evaluation's camera), pixels
+    atomic_steps: int  # training steps of the atomic policy (configs/atomic.py demo variant)
+    nav_variant: str  # configs/nav.py variant the arms train
+    nav_overrides: tuple[tuple[str, Any], ...] = ()  # (dotted field, value) applied to that variant
+    trials: int = 5  # start states per task (per seed)
+    tasks: tuple[str, ...] | None = None  # benchmark task selectors; None = all 27
+    augment_variant: str = "demo"  # configs/augment.py variant
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["nav_overrides"] = [[k, v] for k, v in self.nav_overrides]
+        d["tasks"] = None if self.tasks is None else list(self.tasks)
+        return d
+
+
+SCALES: dict[str, Scale] = {
+    "tiny": Scale(
+        "tiny", num_trajectories=9, image_size=32, atomic_steps=2, nav_variant="demo",
+        nav_overrides=(("num_steps", 10), ("batch_size", 8), ("eval_interval", 10), ("eval.batch_size", 8),
+                       ("eval.num_batches", 1), ("save_interval", 10),
+                       ("log_interval", 5), ("optimizer.warmup_steps", 2), ("data.shuffle_buffer", 64),
+                       ("model.vision.image_size", 28)),
+        trials=1, tasks=("office/chair", "office/door_on_right", "kitchen/windows")),
+    "demo": Scale("demo", num_trajectories=60, image_size=64, atomic_steps=800, nav_variant="demo", trials=2),
+    "sim": Scale("sim", num_trajectories=300, image_size=64, atomic_steps=1500, nav_variant="sim", trials=5),
+}
+
+
+def get_scale(name: str) -> Scale:
+    if name not in SCALES:
+        raise ConfigError(f"--scale={name}: unknown scale; expected one of {', '.join(SCALES)}")
+    return SCALES[name]
+
+
+def nav_config(scale: Scale) -> ml_collections.ConfigDict:
+    """The unlocked nav config the arms train (before the per-arm data fields); read on demand, so a variant
+    that configs/nav.py does not define fails only the scale that uses it."""
+    from cast_jax.train.config_loading import load_config
+
+    try:
+        c = load_config(f"nav:{scale.nav_variant}")
+    except ConfigError as e:
+        raise ConfigError(f"--scale={scale.name} trains nav:{scale.nav_variant}, which configs/nav.py cannot "
+                          f"give: {e}") from e
+    for dotted, value in scale.nav_overrides:
+        *parents, leaf = dotted.split(".")
+        node = c
+        for key in parents:
+            node = node[key]
+        if leaf not in node:
+            raise ConfigError(f"scale {scale.name}: nav:{scale.nav_variant} has no field {dotted!r}")
+        node[leaf] = value
+    return c
