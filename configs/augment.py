@@ -20,6 +20,9 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.out = ""  # output folder: stage rows, VLM answers, tfds/<name>, report.{json,md}
     c.name = "cast_augmented"  # TFDS dataset name under <out>/tfds
     c.atomic_policy = ""  # workdir of a trained atomic-policy run (--config=atomic)
+    # Who draws the counterfactual actions: atomic_policy (CAST) | planner (the synthetic world's collision-checked
+    # canonical motion of each command: a privileged ablation, for generated trajectories only).
+    c.counterfactual_actions = "atomic_policy"
     c.seed = 0  # windows, counterfactual action samples and the train/val split
     c.on_bad = "error"  # error | skip: a bad trajectory stops the run, or is counted and left out
 
@@ -29,14 +32,36 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.windows_per_trajectory = 4  # random windows drawn per trajectory (repeats are drawn once)
 
     c.counterfactual_prefix = -1  # observed frames before the branch; -1 = from the window start
+    # Source poses kept (unobserved, no image) after each hindsight window and atomic segment, so the chunks of
+    # their last frames are the motion that followed (up to this many steps), not padding; 0 = none.
+    c.future_steps = 8
     c.val_fraction = 0.1  # share of trajectories in the val split
 
     c.vlm = ml_collections.ConfigDict()
-    c.vlm.backend = "oracle"  # oracle | noisy_oracle (answers from the generated scenes)
+    # oracle | noisy_oracle (answers from the generated scenes) | gemini | openai (any OpenAI-compatible endpoint)
+    c.vlm.backend = "oracle"
     c.vlm.accuracy_hindsight = 0.6  # noisy_oracle only
     c.vlm.accuracy_counterfactual = 0.7  # noisy_oracle only
     c.vlm.seed = 0  # noisy_oracle only
-    c.vlm.batch_size = 64  # requests per backend call
+    c.vlm.batch_size = 64  # requests per backend call (gemini batch mode: per batch job)
+    # gemini and openai only; keys come from GEMINI_API_KEY / GOOGLE_API_KEY or OPENAI_API_KEY, or api_key_file.
+    c.vlm.model = ""  # "" = gemini-2.5-pro (gemini) or gpt-4o-mini (openai)
+    c.vlm.base_url = ""  # "" = the provider's; e.g. http://localhost:8000/v1 for vLLM, :11434/v1 for Ollama
+    c.vlm.mode = "online"  # gemini: online (one request at a time) | batch (the Batch API, half price, hours)
+    c.vlm.api_key_file = ""  # a file holding the key (never copied anywhere)
+    c.vlm.vertex_project = ""  # gemini on Vertex AI (application-default credentials) instead of an API key
+    c.vlm.vertex_location = "us-central1"
+    c.vlm.max_cost_usd = 0.0  # the folder's budget (reruns included): stop before a request would pass it; 0 = none
+    c.vlm.concurrency = 4  # requests in flight
+    c.vlm.rpm = 0  # requests per minute; 0 = no limit
+    c.vlm.tpm = 0  # estimated tokens per minute; 0 = no limit
+    c.vlm.max_attempts = 6  # tries per request on 429 / 5xx / timeouts / dropped connections
+    c.vlm.retry_base_s = 1.0  # backoff: uniform in [0, retry_base_s * 2**try], at least the Retry-After
+    c.vlm.max_reasks = 2  # re-asks after an invalid answer (the error stated), then the request is rejected
+    c.vlm.timeout_s = 120.0  # per HTTP request
+    c.vlm.poll_s = 30.0  # gemini batch: seconds between job polls
+    c.vlm.price_input_per_mtok = -1.0  # USD per million input tokens; -1 = cast_jax.augment.vlm.pricing.PRICES
+    c.vlm.price_output_per_mtok = -1.0  # USD per million output tokens; -1 = the table
 
     c.progress = True  # tqdm bars on the long stages
 

@@ -1,5 +1,8 @@
 """``python -m cast_jax.augment --config=augment[:VARIANT] --config.src=ROOT --config.out=DIR
---config.atomic_policy=WORKDIR [--config.a.b=value ...]``: unlabeled trajectories -> a CAST RLDS dataset.
+--config.atomic_policy=WORKDIR [--config.a.b=value ...] [--dry_run]``: unlabeled trajectories -> a CAST RLDS
+dataset.
+
+``--dry_run`` prints the VLM requests and estimated cost per stage (cast_jax.augment.estimate) and sends nothing.
 
 Stages and resumption: cast_jax.augment.pipeline. Prints one summary line per stage (with the rows this run
 wrote and its seconds), the dataset's episodes and the VLM counters.
@@ -14,12 +17,17 @@ from cast_jax.train.config_loading import config_from_args, split_config_args
 
 
 def main(argv: list[str]) -> int:
-    from cast_jax.augment import pipeline
+    from cast_jax.augment import estimate, pipeline
 
-    spec, overrides, rest = split_config_args(argv)
+    dry_run = "--dry_run" in argv
+    spec, overrides, rest = split_config_args([a for a in argv if a != "--dry_run"])
     if rest:
-        raise cli.UsageError(f"unknown arguments {rest}; expected --config=augment[:VARIANT] and --config.a.b=value")
+        raise cli.UsageError(f"unknown arguments {rest}; expected --config=augment[:VARIANT], --config.a.b=value "
+                             "and --dry_run")
     config = config_from_args(spec or "augment", overrides)
+    if dry_run:
+        print(estimate.describe(estimate.estimate(config)))
+        return 0
     summary = pipeline.run(config)
     seconds, written = summary["seconds"], summary["rows_written"]
     for stage, counts in summary["stages"].items():
@@ -30,6 +38,10 @@ def main(argv: list[str]) -> int:
     vlm = summary["vlm"]
     print(f"vlm: {vlm['requests_sent']} requests sent in {vlm['calls']} calls, {vlm['cache_hits']} answered "
           f"from the store; rows written: {sum(summary['rows_written'].values())}")
+    usage = summary["vlm_usage"]
+    if usage["cost_usd"] is not None:
+        print(f"vlm usage (all stored answers): {usage['input_tokens']} input + {usage['output_tokens']} output "
+              f"tokens, ${usage['cost_usd']:.4f}")
     print(f"dataset: {config.out}/tfds/{config.name}; report: {config.out}/report.md")
     return 0
 

@@ -10,6 +10,7 @@ source is refused before any work, and nothing is overwritten.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import os
@@ -20,19 +21,24 @@ from typing import Any
 
 import ml_collections
 
-from cast_jax.augment import ingest, report, stages, write
+from cast_jax.augment import actions, backends, ingest, report, stages, write
 from cast_jax.augment.rows import RowLog
-from cast_jax.augment.vlm import AnswerStore, CachedBackend, NoisyOracleBackend, OracleBackend, ValidatingBackend
+from cast_jax.augment.vlm import STAGES as VLM_STAGES
+from cast_jax.augment.vlm import AnswerStore, CachedBackend, RequestsFailed
+from cast_jax.augment.vlm.pricing import CostGuard
+from cast_jax.augment.vlm.store import FAILURES
 from cast_jax.errors import ConfigError, InputError
-from cast_jax.policies import AtomicPolicy
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "cast_jax.augment.manifest/1"
 ROWS_DIR = "rows"
 ANSWERS_DIR = "vlm_answers"
 # Fields that do not change what is produced: a resume may set them differently.
-RESUMABLE_FIELDS: tuple[str, ...] = ("out", "progress", "vlm.batch_size")
-BACKENDS = ("oracle", "noisy_oracle")
+# Throughput, retry and spending settings of network backends change how answers are fetched, not which.
+RESUMABLE_FIELDS: tuple[str, ...] = (
+    "out", "progress", "vlm.batch_size", "vlm.api_key_file", "vlm.max_cost_usd", "vlm.concurrency", "vlm.rpm",
+    "vlm.tpm", "vlm.max_attempts", "vlm.retry_base_s", "vlm.max_reasks", "vlm.timeout_s", "vlm.poll_s",
+    "vlm.price_input_per_mtok", "vlm.price_output_per_mtok")
 
 
 class OutputFolderError(InputError, FileExistsError):
@@ -41,23 +47,23 @@ class OutputFolderError(InputError, FileExistsError):
 
 def check_config(c: ml_collections.ConfigDict) -> None:
     """Raises ConfigError naming the first field that cannot work."""
-    for field in ("src", "out", "atomic_policy", "name"):
+    for field in ("src", "out", "name"):
         if not c[field]:
             raise ConfigError(f"--config.{field} is required")
+    actions.check(c)
     checks = [
         ("on_bad", c.on_bad in ("error", "skip"), "error or skip"),
         ("describe_every", c.describe_every >= 1, ">= 1"),
         ("window_min", 1 <= c.window_min <= c.window_max, "1 <= window_min <= window_max"),
         ("windows_per_trajectory", c.windows_per_trajectory >= 1, ">= 1"),
         ("counterfactual_prefix", c.counterfactual_prefix >= -1, ">= 0, or -1 for the window start"),
+        ("future_steps", c.future_steps >= 0, ">= 0"),
         ("val_fraction", 0.0 <= c.val_fraction < 1.0, "in [0, 1)"),
-        ("vlm.backend", c.vlm.backend in BACKENDS, " or ".join(BACKENDS)),
-        ("vlm.batch_size", c.vlm.batch_size >= 1, ">= 1"),
     ]
     for field, ok, expected in checks:
         if not ok:
-            value = c.vlm[field[4:]] if field.startswith("vlm.") else c[field]
-            raise ConfigError(f"--config.{field}={value!r}: expected {expected}")
+            raise ConfigError(f"--config.{field}={c[field]!r}: expected {expected}")
+    backends.check(c)
 
 
 def manifest(config: ml_collections.ConfigDict, src: Path, found: list[tuple[str, Path]]) -> dict[str, Any]:
@@ -102,15 +108,6 @@ def check_output(out: Path, expected: dict[str, Any]) -> bool:
     return True
 
 
-def backend(config: ml_collections.ConfigDict, src: Path) -> ValidatingBackend:
-    if config.vlm.backend == "noisy_oracle":
-        inner = NoisyOracleBackend(config.vlm.accuracy_hindsight, config.vlm.accuracy_counterfactual,
-                                   config.vlm.seed, root=src)
-    else:
-        inner = OracleBackend(root=src)
-    return ValidatingBackend(inner)
-
-
 def _write_json(path: Path, value: Any) -> None:
     tmp = path.with_suffix(".tmp")
     with tmp.open("w") as f:
@@ -136,27 +133,44 @@ def run(config: ml_collections.ConfigDict) -> dict[str, Any]:
     found = ingest.discover(src)
     expected = manifest(config, src, found)
     check_output(out, expected)
-    policy = AtomicPolicy.load(config.atomic_policy)  # RunNotFoundError: missing or not an atomic run
+    action_source = actions.make_source(config)  # RunNotFoundError: a missing atomic run, or not an atomic run
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / MANIFEST, expected)
 
     logs = {stage: RowLog(out / ROWS_DIR / f"{stage}.jsonl") for stage in stages.STAGES}
-    vlm_backend = backend(config, src)
+    guard = CostGuard(config.vlm.max_cost_usd)
+    vlm_backend = backends.make(config, src, out / ANSWERS_DIR, guard)
     seconds: dict[str, float] = {}
     with AnswerStore(out / ANSWERS_DIR, vlm_backend.name) as store:
         vlm = CachedBackend(vlm_backend, store, batch_size=config.vlm.batch_size)
-        ctx = stages.Context(config, out, vlm, policy, logs)
+        if config.vlm.max_cost_usd > 0:  # the budget bounds the folder's spend, reruns included
+            guard.spent = vlm.usage(VLM_STAGES)["cost_usd"] or 0.0
+        ctx = stages.Context(config, out, vlm, action_source, logs)
         for name, stage in (("ingest", lambda c: stages.ingest(c, found)),
                             ("decompose", stages.decompose_stage), ("describe", stages.describe),
                             ("summarize", stages.summarize), ("filter", stages.filter_stage),
                             ("counterfactual", stages.counterfactual), ("actions", stages.actions)):
+            failed = vlm.failed
             with _timed(seconds, name):
                 stage(ctx)
-    with _timed(seconds, "write"):
-        counts = write.write(ctx)
-    with _timed(seconds, "report"):
-        summary = report.write(ctx, counts)
+            if vlm.failed > failed:
+                raise _unanswered(store, name, vlm.failed - failed)
+        with _timed(seconds, "write"):
+            counts = write.write(ctx)
+        with _timed(seconds, "report"):
+            summary = report.write(ctx, counts)
     summary["vlm"] = {"calls": vlm.calls, "requests_sent": vlm.requests_sent, "cache_hits": vlm.cache_hits}
     summary["rows_written"] = {stage: log.written for stage, log in logs.items()}
     summary["seconds"] = seconds
     return summary
+
+
+def _unanswered(store: AnswerStore, stage: str, count: int) -> RequestsFailed:
+    """The error that ends a run whose stage left requests unanswered (after finishing all the others)."""
+    records = [r for r in store.outstanding_failures() if r["stage"] == stage]
+    kinds = collections.Counter(str(r["kind"]) for r in records)
+    example = f" (e.g. {records[-1]['reason']})" if records else ""
+    return RequestsFailed(
+        f"{count} {stage} requests got no answer: " + ", ".join(f"{n} {k}" for k, n in sorted(kinds.items()))
+        + f"{example}; reasons in {store.root / FAILURES}. Every answer received is stored: rerun the same "
+        "command to ask only these again")

@@ -17,6 +17,7 @@ from cast_jax.atomic_commands import ATOMIC_COMMANDS
 from cast_jax.augment import figures
 from cast_jax.augment.information import Sample, bound, episode_samples
 from cast_jax.augment.stages import Context, window_segments
+from cast_jax.augment.vlm import STAGES as VLM_STAGES
 from cast_jax.augment.write import counterfactual_start
 
 
@@ -87,7 +88,8 @@ def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
                            "rejected": {reason: sum(r["rejected"][reason] for r in counterfactual)
                                         for reason in ("executed", "repeat")}},
         "actions": {"in": len(actions), "kept": len(kept_actions),
-                    "rejected": {"outside_band": len(actions) - len(kept_actions)}},
+                    "rejected": {"outside_band": 0, **collections.Counter(
+                        r.get("reason") or "outside_band" for r in actions if r["status"] != "kept")}},
     }
     return {
         "stages": stages,
@@ -105,6 +107,7 @@ def build(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
             "counterfactual_episodes": _accuracy([r["correct"] for r in kept_actions]),
         },
         "information": {name: bound(samples) for name, samples in _samples(ctx).items()},
+        "vlm_usage": ctx.vlm.usage(VLM_STAGES),
     }
 
 
@@ -121,6 +124,10 @@ def markdown(report: dict[str, Any]) -> str:
     for what, acc in report["label_accuracy"].items():
         lines.append(f"- {what}: " + ("not recorded by the backend" if acc is None else
                                       f"{acc['correct']}/{acc['labels']} = {acc['accuracy']:.1%}"))
+    vlm = report["vlm_usage"]
+    cost = "not reported" if vlm["cost_usd"] is None else f"${vlm['cost_usd']:.4f}"
+    lines += ["", "## VLM", "", f"- {vlm['backend']}: {vlm['answers']} answers, {vlm['input_tokens']} input and "
+              f"{vlm['output_tokens']} output tokens reported, cost {cost}; {vlm['unanswered']} requests unanswered"]
     lines += _information_markdown(report["information"])
     lines += ["", "## Counterfactual branches", ""]
     if not report["figures"]:

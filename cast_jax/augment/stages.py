@@ -11,23 +11,22 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 import ml_collections
 import numpy as np
-from PIL import Image
 from tqdm import tqdm
 
 from cast_jax.atomic_commands import ATOMIC_COMMANDS, AtomicCommand
 from cast_jax.augment import prompts
+from cast_jax.augment.actions import ActionSource
 from cast_jax.augment.decompose import Segment, chunk_band, decompose
 from cast_jax.augment.ingest import BadInputTrajectory, Trajectory, read
 from cast_jax.augment.rows import RowLog
 from cast_jax.augment.vlm import CachedBackend, VLMRequest, label_correctness
-from cast_jax.policies import AtomicPolicy, chunk_to_poses
+from cast_jax.policies import chunk_to_poses
 
 STAGES: tuple[str, ...] = ("ingest", "decompose", "describe", "summarize", "filter", "counterfactual", "actions")
 
@@ -41,7 +40,7 @@ class Context:
     config: ml_collections.ConfigDict
     out: Path
     vlm: CachedBackend
-    policy: AtomicPolicy
+    actions: ActionSource  # draws each counterfactual's chunk (stage 6)
     logs: dict[str, RowLog]
     trajectories: dict[str, Trajectory] = dataclasses.field(default_factory=dict)  # the readable ones
     segments: dict[str, list[Segment]] = dataclasses.field(default_factory=dict)
@@ -62,11 +61,15 @@ def batches(items: Sequence[T], size: int) -> Iterator[Sequence[T]]:
 
 def _ask(ctx: Context, stage: str, pending: Sequence[tuple[str, VLMRequest, dict[str, Any]]],
          finish: Any) -> None:
-    """Asks the VLM for each (key, request, row so far) in batches; `finish(row, response)` completes a row."""
+    """Asks the VLM for each (key, request, row so far) in batches; `finish(row, response)` completes a row.
+
+    A request left unanswered (recorded in the answer store, counted in `ctx.vlm.failed`) makes no row, so
+    the next run asks it again; the pipeline stops after the stage."""
     for batch in ctx.progress(list(batches(pending, ctx.config.vlm.batch_size)), stage):
-        responses = ctx.vlm.answer([request for _, request, _ in batch])
+        responses = ctx.vlm.answer_available([request for _, request, _ in batch])
         ctx.logs[stage].append([finish({"key": key, **row}, response)
-                                for (key, _, row), response in zip(batch, responses, strict=True)])
+                                for (key, _, row), response in zip(batch, responses, strict=True)
+                                if response is not None])
 
 
 # -- 1. ingest, 2. decompose --------------------------------------------------------------------
@@ -231,28 +234,11 @@ def counterfactual(ctx: Context) -> None:
 # -- 6. counterfactual actions ------------------------------------------------------------------
 
 
-def _frame(traj: Trajectory, frame: int, size: tuple[int, int]) -> np.ndarray:
-    """Frame `frame` as uint8 [h, w, 3] at the policy's input size (h, w)."""
-    with Image.open(io.BytesIO(traj.image(frame))) as img:
-        img = img.convert("RGB")
-        if img.size != (size[1], size[0]):
-            img = img.resize((size[1], size[0]), Image.Resampling.BILINEAR)
-        return np.asarray(img, np.uint8)
-
-
-def observation(ctx: Context, traj: Trajectory, frame: int) -> tuple[np.ndarray, np.ndarray]:
-    """-> images uint8 [context, h, w, 3] ending at `frame`, mask bool [context] (False before the start,
-    where the first frame stands in)."""
-    context, size = ctx.policy.config.context, tuple(ctx.policy.config.input_size)
-    indices = np.arange(frame - context + 1, frame + 1)
-    images = np.stack([_frame(traj, max(int(i), 0), size) for i in indices])
-    return images, indices >= 0
-
-
 def actions(ctx: Context) -> None:
-    """The atomic policy's chunk for each proposed command; a chunk outside the command's band is rejected.
+    """The action source's chunk for each proposed command (`cast_jax.augment.actions`); a chunk outside the
+    command's band is rejected ("outside_band"), as is a planner motion that would collide ("collision").
 
-    Each row is sampled alone with a seed derived from its key, so a rerun draws the same chunk.
+    Each row is drawn alone with a seed derived from its key, so a rerun draws the same chunk.
     """
     log = ctx.logs["actions"]
     todo = [(f"{row['key']}:{pair['index']}", row, pair) for row in ctx.logs["counterfactual"].rows()
@@ -260,15 +246,14 @@ def actions(ctx: Context) -> None:
     todo = [item for item in todo if item[0] not in log]
     for key, row, pair in ctx.progress(todo, "actions"):
         traj, b = ctx.trajectories[row["trajectory"]], row["frame"]
-        images, mask = observation(ctx, traj, b)
-        chunk = ctx.policy.sample(images[None], [pair["command"]], derived_seed(ctx.config.seed, "action", key),
-                                  mask[None])[0]
-        band = int(chunk_band(chunk, xp=np))
+        chunk = ctx.actions(traj, b, pair["command"], derived_seed(ctx.config.seed, "action", key))
+        band = -1 if chunk is None else int(chunk_band(chunk, xp=np))
         kept = band == ATOMIC_COMMANDS.index(pair["command"])
         pose = np.array([*traj.positions[b], traj.yaws[b]])
         log.append([{
             "key": key, "trajectory": traj.id, "window": row["window"], "frame": b, "index": pair["index"],
             "command": pair["command"], "instruction": pair["instruction"], "correct": pair["correct"],
             "band": ATOMIC_COMMANDS[band] if band >= 0 else "", "status": "kept" if kept else "rejected",
+            "reason": "" if kept else ("collision" if chunk is None else "outside_band"),
             "poses": chunk_to_poses(chunk, pose, traj.spacing).tolist() if kept else None,
         }])

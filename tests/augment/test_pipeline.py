@@ -90,8 +90,12 @@ def test_end_to_end_then_rerun_does_nothing(src: Path, atomic_run: str, augmente
     assert branches == {"hindsight", "atomic", "counterfactual"}
     assert sum(ep["meta"]["branch"] == "counterfactual" for ep in episodes) == stages["actions"]["kept"]
     for ep in episodes:
-        meta, n = ep["meta"], len(ep["observed"])
+        meta, n = ep["meta"], int(ep["observed"].sum())
         source, start = meta["source_episode_id"], meta["source_start"]
+        if meta["branch"] != "counterfactual":  # observed frames, then the source's next poses (at most 8)
+            tail = len(ep["observed"]) - n
+            assert ep["observed"][:n].all() and tail == min(8, len(poses[source]) - start - n)
+            np.testing.assert_allclose(ep["positions"], poses[source][start: start + n + tail], atol=1e-5)
         if meta["branch"] == "counterfactual":
             b = meta["branch_index"]
             branch = start + b
@@ -102,7 +106,7 @@ def test_end_to_end_then_rerun_does_nothing(src: Path, atomic_run: str, augmente
             np.testing.assert_allclose(ep["positions"][:b + 1], poses[source][start: branch + 1], atol=1e-5)
         elif meta["branch"] == "hindsight":
             window = kept_windows[f"{source}:{start}-{start + n - 1}"]
-            assert meta["instructions"] == window["kept"] and ep["observed"].all()
+            assert meta["instructions"] == window["kept"]
         else:
             end, command = segments[source][start]
             assert n == end - start + 1 and meta["instructions"] == [command] == [meta["atomic_command"]]

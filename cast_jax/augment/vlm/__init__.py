@@ -20,6 +20,8 @@ from cast_jax.augment.vlm.base import (
     SUMMARIZE,
     AnswerError,
     BackendError,
+    RequestsFailed,
+    StreamingBackend,
     VLMBackend,
     VLMRequest,
     VLMResponse,
@@ -34,7 +36,7 @@ from cast_jax.augment.vlm.wrappers import BudgetBackend, BudgetExceeded, Validat
 __all__ = [
     "COUNTERFACTUAL", "DESCRIBE", "FILTER", "STAGES", "SUMMARIZE",
     "AnswerError", "AnswerStore", "BackendError", "BudgetBackend", "BudgetExceeded", "CachedBackend",
-    "NoisyOracleBackend", "OracleBackend", "SchemaViolation", "StoreError", "VLMBackend", "VLMRequest",
-    "VLMResponse", "ValidatingBackend", "check_responses", "image_mime_type", "label_correctness",
-    "validate", "validate_response",
+    "NoisyOracleBackend", "OracleBackend", "RequestsFailed", "SchemaViolation", "StoreError", "StreamingBackend",
+    "VLMBackend", "VLMRequest", "VLMResponse", "ValidatingBackend", "check_responses", "image_mime_type",
+    "label_correctness", "validate", "validate_response",
 ]

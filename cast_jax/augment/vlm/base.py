@@ -18,7 +18,7 @@ import json
 import math
 import re
 import types
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 from cast_jax.augment.vlm.schema import check_schema
@@ -39,6 +39,10 @@ _IMAGE_MAGIC: dict[bytes, str] = {b"\xff\xd8\xff": "image/jpeg", b"\x89PNG\r\n\x
 
 class BackendError(RuntimeError):
     """A backend broke the protocol (answers missing, extra, or for other requests): a bug, not an input."""
+
+
+class RequestsFailed(InputError, RuntimeError):
+    """Requests left without an answer after their retries; recorded in the answer store, asked again next run."""
 
 
 class AnswerError(InputError, ValueError):
@@ -117,6 +121,8 @@ class VLMRequest:
     schema: Mapping[str, Any]
     ref: Mapping[str, Any]
     id: str = dataclasses.field(init=False)
+    # The identity of what a VLM is shown (the id less `ref`): requests equal in it get one paid answer.
+    wire_id: str = dataclasses.field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not STAGE_NAME.fullmatch(self.stage):
@@ -140,6 +146,8 @@ class VLMRequest:
         object.__setattr__(self, "schema", schema)
         object.__setattr__(self, "ref", ref)
         object.__setattr__(self, "id", hashlib.sha256(canonical_json(identity).encode()).hexdigest())
+        del identity["ref"]
+        object.__setattr__(self, "wire_id", hashlib.sha256(canonical_json(identity).encode()).hexdigest())
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, VLMRequest) and other.id == self.id
@@ -196,6 +204,23 @@ class VLMBackend(Protocol):
     def name(self) -> str: ...
 
     def answer(self, requests: Sequence[VLMRequest]) -> list[VLMResponse]: ...
+
+
+# on_answer(request, response) / on_failure(request, kind "failed" | "rejected", reason, attempts)
+OnAnswer = Callable[[VLMRequest, VLMResponse], None]
+OnFailure = Callable[[VLMRequest, str, str, int], None]
+
+
+@runtime_checkable
+class StreamingBackend(Protocol):
+    """A backend that reports each answer (or failure) as it arrives, so it is stored at once: a killed run
+    loses only the requests in flight. `answer_each` returns when every request is reported, or raises
+    (BudgetExceeded) after reporting those that finished."""
+
+    @property
+    def name(self) -> str: ...
+
+    def answer_each(self, requests: Sequence[VLMRequest], on_answer: OnAnswer, on_failure: OnFailure) -> None: ...
 
 
 def check_responses(requests: Sequence[VLMRequest], responses: Sequence[VLMResponse], backend: str) -> None:

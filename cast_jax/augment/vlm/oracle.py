@@ -35,7 +35,7 @@ from cast_jax.augment.vlm.base import COUNTERFACTUAL, DESCRIBE, FILTER, SUMMARIZ
 from cast_jax.sim.labeler import Counterfactual, OracleLabeler
 
 # Part of the backends' names, hence of their answer stores: bump it when answers change.
-ORACLE_VERSION = 1
+ORACLE_VERSION = 2
 
 
 class _AllFeasibleLabeler(OracleLabeler):
@@ -141,8 +141,20 @@ class OracleBackend:
         answer, truth = stage(request, _seeded("answer", self.seed, request.id))
         return VLMResponse(request.id, answer, json.dumps(answer), self.name, meta={"truth": truth} if truth else {})
 
+    def true_hindsight(self, trajectory: str, start: int, end: int) -> tuple[str, ...]:
+        """The correct hindsight instructions of a window (for scoring another backend's labels)."""
+        return self._load(trajectory).hindsight(start, end)
+
+    def true_counterfactuals(self, trajectory: str, frame: int, executed: str) -> list[tuple[str, str]]:
+        """The correct (command, instruction) alternatives at a decision point, without `executed`."""
+        return [(cf.command.value, cf.instruction) for cf in self._load(trajectory).feasible(frame)
+                if cf.command != executed]
+
     def _trajectory(self, request: VLMRequest) -> _Trajectory:
-        path = Path(_ref(request, "trajectory"))
+        return self._load(_ref(request, "trajectory"))
+
+    def _load(self, trajectory: str) -> _Trajectory:
+        path = Path(trajectory)
         if self.root is not None and not path.is_absolute():
             path = self.root / path
         trajectory = self._trajectories.get(path)

@@ -8,14 +8,41 @@ validates every fresh answer (where a retry wrapper can see the failure) and cha
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
-from cast_jax.augment.vlm.base import AnswerError, VLMBackend, VLMRequest, VLMResponse, check_responses
+from cast_jax.atomic_commands import ATOMIC_COMMANDS
+from cast_jax.augment.vlm.base import (
+    COUNTERFACTUAL,
+    AnswerError,
+    VLMBackend,
+    VLMRequest,
+    VLMResponse,
+    check_responses,
+)
 from cast_jax.augment.vlm.schema import SchemaViolation, validate
 from cast_jax.errors import InputError
 
 
 class BudgetExceeded(InputError, RuntimeError):
     """A batch would go past the request or cost limit set for this run; nothing of it was sent."""
+
+
+def semantic_problem(request: VLMRequest, answer: Any) -> str | None:
+    """What makes a schema-valid answer unusable for its stage, or None. Counterfactual: every command in
+    the enum, none the executed one (`ref["executed"]`, read here and never sent) and none repeated."""
+    if request.stage != COUNTERFACTUAL:
+        return None
+    executed, seen = request.ref.get("executed"), set()
+    for i, item in enumerate(answer["counterfactuals"]):
+        command = item["atomic_command"]
+        if command not in ATOMIC_COMMANDS:
+            return f"counterfactuals[{i}].atomic_command {command!r} is not one of {', '.join(ATOMIC_COMMANDS)}"
+        if command == executed:
+            return f"counterfactuals[{i}].atomic_command is {command!r}, the command the robot executed"
+        if command in seen:
+            return f"counterfactuals[{i}].atomic_command {command!r} repeats an earlier one"
+        seen.add(command)
+    return None
 
 
 def validate_response(request: VLMRequest, response: VLMResponse) -> None:
