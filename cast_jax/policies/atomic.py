@@ -22,7 +22,8 @@ import numpy as np
 from cast_jax.data.normalization import ActionNormalization, maps_from_json
 from cast_jax.models import atomic as model_lib
 from cast_jax.models import diffusion
-from cast_jax.policies import checkpoint
+from cast_jax.policies import batching, checkpoint
+from cast_jax.policies.images import decode_frame
 
 KIND = "atomic"  # the "policy" entry of an atomic-policy run's metadata
 
@@ -60,6 +61,7 @@ class AtomicPolicy:
         schedule = diffusion.squared_cosine_schedule(config.diffusion_steps)
         self.timesteps, self.eta = diffusion.sampler_timesteps(schedule, method, ddim_steps, eta)
         self._sample = jax.jit(self._normalized_chunks)
+        self._sample_each = batching.per_item(self._item_chunks, (config.horizon, config.action_dim), jnp.float32)
 
     @staticmethod
     def abstract_params(metadata: dict[str, Any]) -> Any:
@@ -112,12 +114,69 @@ class AtomicPolicy:
         normalized = np.asarray(self._sample(self.params, images, command, keys, image_mask))
         return self.normalization.unnormalize(normalized)
 
-    def act(self, image: np.ndarray, instruction: str, seed: int = 0) -> np.ndarray:
-        """One observation -> one chunk [H, 2]: image uint8 [context, h, w, 3] ([h, w, 3] when context is 1)."""
+    def _item_chunks(self, params: Any, item: tuple[jax.Array, jax.Array, jax.Array, jax.Array]) -> jax.Array:
+        """One observation [1, ...] keyed as `sample` keys sample 0 of seed `item`'s seed -> [1, H, A]."""
+        images, command, seed, image_mask = item
+        keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(s), 0))(seed)
+        return self._normalized_chunks(params, images, command, keys, image_mask)
+
+    @property
+    def context(self) -> int:
+        """Frames per observation, the current one included (the benchmark's context protocol)."""
+        return self.config.context
+
+    def observation(self, image: np.ndarray | Sequence[bytes]) -> np.ndarray:
+        """One observation -> uint8 [context, h, w, 3]: the context frames as an array ([h, w, 3] when context
+        is 1) or as JPEG/PNG bytes per frame (decoded to the trained frame size by the input pipeline's op)."""
+        if isinstance(image, bytes):
+            image = [image]
+        if isinstance(image, list | tuple):
+            if not all(isinstance(f, bytes) for f in image):
+                raise ValueError("encoded context frames must all be bytes")
+            image = np.stack([decode_frame(f, tuple(self.config.input_size)) for f in image])
         image = np.asarray(image)
         if image.ndim == 3 and self.config.context == 1:
             image = image[None]
         if image.ndim != 4:
             raise ValueError(f"act takes the {self.config.context} context frames [context, h, w, 3] of one "
                              f"observation, got shape {image.shape}")
-        return self.sample(image[None], [instruction], seed)[0]
+        model_lib.check_images(image[None], self.config)
+        return image
+
+    def act(self, image: np.ndarray, instruction: str, seed: int = 0,
+            image_mask: np.ndarray | None = None) -> np.ndarray:
+        """One observation -> one chunk [H, 2]: image uint8 [context, h, w, 3] ([h, w, 3] when context is 1),
+        image_mask bool [context] as in `sample`."""
+        mask = None if image_mask is None else np.asarray(image_mask, bool)[None]
+        return self.sample(self.observation(image)[None], [instruction], seed, image_mask=mask)[0]
+
+    def act_batch(self, images: Sequence[np.ndarray | Sequence[bytes]], instructions: Sequence[str],
+                  seeds: Sequence[int] | None = None, image_masks: Sequence[np.ndarray | None] | None = None,
+                  exact: bool = True) -> np.ndarray:
+        """B observations (each as `act` takes it) in one jitted call -> float32 [B, H, 2].
+
+        seeds: per observation (default 0 each); image_masks: bool [context] or None (all real) each.
+        exact: row i is bit for bit `act(images[i], instructions[i], seeds[i], image_masks[i])` (the batch-1
+        program in a loop, cast_jax/policies/batching.py); False: one vectorized call, equal up to rounding.
+        """
+        n = len(images)
+        seeds = [0] * n if seeds is None else list(seeds)
+        image_masks = [None] * n if image_masks is None else list(image_masks)
+        if not len(instructions) == len(seeds) == len(image_masks) == n:
+            raise ValueError(f"{n} observations, {len(instructions)} commands, {len(seeds)} seeds and "
+                             f"{len(image_masks)} masks")
+        frames = np.stack([self.observation(im) for im in images])
+        masks = np.stack([np.ones(self.config.context, bool) if m is None else np.asarray(m, bool)
+                          for m in image_masks])
+        if masks.shape != frames.shape[:2] or not masks[:, -1].all():
+            raise ValueError(f"image_mask: expected bool [{self.config.context}] with the current (last) frame "
+                             f"True, got shape {list(masks.shape[1:])}")
+        command = model_lib.encode_commands(instructions, self.config)
+        seed = np.asarray(seeds, np.int32)
+        if exact:
+            padded = batching.pad_leading((frames, command, seed, masks), batching.bucket(n))
+            normalized = np.asarray(self._sample_each(self.params, padded, n))[:n]
+        else:
+            keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(s), 0))(jnp.asarray(seed))
+            normalized = np.asarray(self._sample(self.params, frames, command, keys, masks))
+        return self.normalization.unnormalize(normalized)

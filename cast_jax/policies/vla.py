@@ -7,6 +7,7 @@ training preprocessing: the input pipeline's resize op and `cast_jax.data.batche
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -18,6 +19,8 @@ from cast_jax.data.normalization import maps_from_json
 from cast_jax.models import decode
 from cast_jax.models.paligemma import PaliGemma, PaliGemmaConfig
 from cast_jax.models.paligemma import init_params as init_paligemma
+from cast_jax.policies import batching
+from cast_jax.policies.images import decode_frame
 from cast_jax.tokenizers.action import BinActionTokenizer
 
 KIND = "vla"  # the "policy" entry of a VLA run's metadata
@@ -55,7 +58,9 @@ class VLAPolicy:
         self.decoding = decoding or metadata.get("decoding", "argmax")
         if self.decoding not in decode.RULES:
             raise ValueError(f"unknown decoding rule {self.decoding!r}; expected one of {sorted(decode.RULES)}")
-        self._generate = jax.jit(lambda p, b: action_tokens(self.model, p, b, self.tokenizer.action, self.decoding))
+        tokens = lambda p, b: action_tokens(self.model, p, b, self.tokenizer.action, self.decoding)
+        self._generate = jax.jit(tokens)
+        self._generate_each = batching.per_item(tokens, (self.tokenizer.action.num_tokens,), jnp.int32)
 
     @staticmethod
     def abstract_params(metadata: dict[str, Any]) -> Any:
@@ -70,13 +75,21 @@ class VLAPolicy:
     def action_tokenizer(self) -> BinActionTokenizer:
         return self.tokenizer.action
 
-    def preprocess_image(self, image: np.ndarray) -> np.ndarray:
-        """uint8 [H, W, 3] -> uint8 [S, S, 3] at the model's resolution, resized by the input pipeline's own
-        decode/resize op (losslessly encoded first), so serving sees what training saw."""
+    @property
+    def image_size(self) -> int:
+        """S: the model's square input resolution (any other size is resized to it)."""
+        return self.model_config.vision.image_size
+
+    def preprocess_image(self, image: np.ndarray | bytes) -> np.ndarray:
+        """uint8 [H, W, 3] (or its JPEG/PNG bytes) -> uint8 [S, S, 3] at the model's resolution, decoded and
+        resized by the input pipeline's own decode/resize op (arrays losslessly encoded first), so serving sees
+        what training saw."""
+        size = self.image_size
+        if isinstance(image, bytes):
+            return decode_frame(image, (size, size))
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
             raise ValueError(f"expected a uint8 [H, W, 3] image, got {image.dtype} {image.shape}")
-        size = self.model_config.vision.image_size
         if image.shape[:2] == (size, size):
             return image
         import tensorflow as tf
@@ -85,15 +98,44 @@ class VLAPolicy:
 
         return decode_resize(tf.io.encode_png(image), tf.constant(True), (size, size)).numpy()
 
-    def inputs(self, images: np.ndarray, instructions: list[str]) -> VLABatch:
-        """uint8 [B, H, W, 3] + B instructions -> the prompt-only model batch (the training layout's prefix)."""
+    def inputs(self, images: np.ndarray | Sequence[np.ndarray | bytes], instructions: Sequence[str]) -> VLABatch:
+        """uint8 [B, H, W, 3] (or B images of any size, arrays or JPEG/PNG bytes) + B instructions -> the
+        prompt-only model batch (the training layout's prefix)."""
+        if len(images) != len(instructions):
+            raise ValueError(f"{len(instructions)} instructions for {len(images)} images")
         images = np.stack([self.preprocess_image(im) for im in images])
         return make_model_inputs(images, instructions, None, encoder=self.encoder)
 
-    def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
+    def act_tokens(self, image: np.ndarray | bytes, instruction: str) -> np.ndarray:
         """The action tokens int32 [H*D] (what `act` decodes), chosen by the run's decoding rule."""
-        return np.asarray(self._generate(self.params, self.inputs(np.asarray(image)[None], [instruction])))[0]
+        return np.asarray(self._generate(self.params, self.inputs([image], [instruction])))[0]
 
-    def act(self, image: np.ndarray, instruction: str) -> np.ndarray:
+    def act(self, image: np.ndarray | bytes, instruction: str) -> np.ndarray:
+        """uint8 [H, W, 3] (or JPEG/PNG bytes) + instruction -> float32 [H, D] (waypoint units for navigation)."""
         normalized, _ = self.action_tokenizer.decode(self.act_tokens(image, instruction))
         return self.normalization.unnormalize(normalized).astype(np.float32)
+
+    def act_tokens_batch(self, images: Sequence[np.ndarray | bytes], instructions: Sequence[str],
+                         exact: bool = True) -> np.ndarray:
+        """B observations in one jitted call -> int32 [B, H*D].
+
+        exact: each row is bit for bit `act_tokens(images[i], instructions[i])` (the batch-1 program in a loop,
+        cast_jax/policies/batching.py); False: one vectorized forward over the batch, faster on accelerators,
+        whose logits may differ from batch 1's in the last bits (so, rarely, a near-tied bin)."""
+        batch = self.inputs(images, instructions)
+        if not exact:
+            return np.asarray(self._generate(self.params, batch))
+        n = len(instructions)
+        padded = batching.pad_leading(batch, batching.bucket(n))
+        return np.asarray(self._generate_each(self.params, padded, n))[:n]
+
+    def decode_tokens(self, tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """int [..., H*D] -> (the un-normalized chunk float32 [..., H, D], valid bool [..., H, D]), as `act`."""
+        normalized, valid = self.action_tokenizer.decode(np.asarray(tokens))
+        return self.normalization.unnormalize(normalized).astype(np.float32), valid
+
+    def act_batch(self, images: Sequence[np.ndarray | bytes], instructions: Sequence[str],
+                  exact: bool = True) -> np.ndarray:
+        """B observations -> float32 [B, H, D]; with `exact`, row i is bit for bit `act(images[i], ...)`."""
+        return self.decode_tokens(self.act_tokens_batch(images, instructions, exact))[0]
+
