@@ -6,8 +6,8 @@
    and odometry in the GNM layout, like a real robot's logs (plus the scene each was driven in).
 2. A small diffusion atomic policy (`atomic:demo`) learns the six atomic commands from those same
    trajectories (their atomic segments, labeled from odometry).
-3. `cast_jax.augment` (`augment:demo`, the oracle VLM reading the scenes) labels the trajectories in
-   hindsight, proposes counterfactual instructions at the decision points and draws their actions
+3. `cast_jax.augment` (`augment:<demo.augment>`, the oracle VLM reading the scenes) labels the trajectories
+   in hindsight, proposes counterfactual instructions at the decision points and draws their actions
    from the atomic policy: one CAST RLDS dataset (with its report.md).
 4. `nav:demo` (the `--config.` overrides apply to it) trains on that dataset in --workdir.
 5. The closed-loop steerability benchmark scores the trained VLA on 27 held-out tasks.
@@ -36,7 +36,7 @@ EXPLORED = "sim_explored"  # the unlabeled trajectories as RLDS, under <generate
 ATOMIC_VAL_EVERY = 10  # every 10th trajectory is held out of the atomic policy's training
 # Part of every cache key: bump it whenever the world, the explorer or the augmentation changes what steps 1-3
 # produce, so that no run trains on data cached by older code.
-DATA_VERSION = 4
+DATA_VERSION = 5
 
 
 def _log(started: float, message: str) -> None:
@@ -44,9 +44,10 @@ def _log(started: float, message: str) -> None:
 
 
 def data_root(config: ml_collections.ConfigDict) -> Path:
-    """The cache folder of this data: another trajectory count, seed or image size is another folder."""
+    """The cache folder of this data: another trajectory count, seed, image size, atomic-policy training or
+    augmentation variant is another folder."""
     d = config.demo
-    key = f"v{DATA_VERSION}_n{d.num_trajectories}_s{config.seed}_px{d.image_size}_a{d.atomic_steps}"
+    key = f"v{DATA_VERSION}_n{d.num_trajectories}_s{config.seed}_px{d.image_size}_a{d.atomic_steps}_{d.augment}"
     return Path(config.cache_dir).expanduser() / "demo" / key
 
 
@@ -90,7 +91,7 @@ def augment_config(root: Path, src: Path, atomic_workdir: str, config: ml_collec
                    ) -> ml_collections.ConfigDict:
     from configs import augment
 
-    c = augment.get_config("demo")
+    c = augment.get_config(config.demo.augment)
     c.src, c.out, c.name, c.seed = str(src), str(root / AUGMENTED), DATASET, config.seed
     c.atomic_policy = atomic_workdir
     return c

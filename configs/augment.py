@@ -3,7 +3,8 @@
 Variants:
   (none), nav  the paper's numbers: a description every 3rd frame, windows of 10-30 described frames.
   tiny         small windows and splits for tests on 30-50 frame generated trajectories.
-  demo         what python -m cast_jax.demo runs: windows of 12-28 frames on its explorer trajectories.
+  demo         what python -m cast_jax.demo runs for nav:demo: windows of 12-28 frames (2.4-5.6 m).
+  sim          what it runs for nav:sim: windows of 20-60 frames (4-12 m), as far as the benchmark's goals.
 
 Fields listed in `RESUMABLE_FIELDS` (cast_jax.augment.pipeline) may change between a run and its
 resume; every other field is recorded in DIR/manifest.json and must match.
@@ -77,4 +78,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.describe_every = 2
         c.window_min, c.window_max, c.windows_per_trajectory = 6, 14, 6
         return c
-    raise ValueError(f"unknown augment variant {variant!r}; known: nav, tiny, demo")
+    if variant == "sim":  # nav:sim: the benchmark's goals are 5-12 m away, so are the windows' ends
+        c.describe_every = 2
+        c.window_min, c.window_max, c.windows_per_trajectory = 10, 30, 6
+        return c
+    raise ValueError(f"unknown augment variant {variant!r}; known: nav, tiny, demo, sim")

@@ -61,8 +61,9 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.model.text.update(width=64, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16)
         # python -m cast_jax.demo explores, trains the atomic policy and augments on first use; the paths
         # below are where it caches that data for the default demo fields (cast_jax.demo.data_root).
-        c.demo = ml_collections.ConfigDict({"num_trajectories": 60, "image_size": 64, "atomic_steps": 800})
-        demo_root = f"{common.DEFAULT_CACHE_DIR}/demo/v4_n60_s0_px64_a800"
+        c.demo = ml_collections.ConfigDict({"num_trajectories": 60, "image_size": 64, "atomic_steps": 800,
+                                            "augment": "demo"})  # augment: the configs/augment.py variant
+        demo_root = f"{common.DEFAULT_CACHE_DIR}/demo/v5_n60_s0_px64_a800_demo"
         c.data.data_dir = f"{demo_root}/augmented/tfds"
         c.data.datasets = "sim_cast"
         c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 1.0})
@@ -87,8 +88,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         return c
     if variant == "sim":
         c = get_config("demo")
-        c.demo.num_trajectories = 300
-        sim_root = f"{common.DEFAULT_CACHE_DIR}/demo/v4_n300_s0_px64_a800"
+        c.demo.num_trajectories, c.demo.augment = 300, "sim"
+        sim_root = f"{common.DEFAULT_CACHE_DIR}/demo/v5_n300_s0_px64_a800_sim"
         c.data.data_dir = f"{sim_root}/augmented/tfds"
         c.tokenizer.train_corpus = f"{sim_root}/instructions.txt"
         c.data.branch_weights = ml_collections.ConfigDict(CAST_MIXTURE)

@@ -47,7 +47,8 @@ SCALES: dict[str, Scale] = {
                        ("model.vision.image_size", 28)),
         trials=1, tasks=("office/chair", "office/door_on_right", "kitchen/windows")),
     "demo": Scale("demo", num_trajectories=60, image_size=64, atomic_steps=800, nav_variant="demo", trials=2),
-    "sim": Scale("sim", num_trajectories=300, image_size=64, atomic_steps=1500, nav_variant="sim", trials=5),
+    "sim": Scale("sim", num_trajectories=300, image_size=64, atomic_steps=1500, nav_variant="sim", trials=5,
+                 augment_variant="sim"),
 }
 
 

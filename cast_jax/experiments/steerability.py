@@ -151,7 +151,7 @@ def demo_fields(scale: scales.Scale, seed: int, cache_dir: Path) -> ml_collectio
     """The fields cast_jax.demo's explore / atomic_config read, for this scale and seed."""
     return ml_collections.ConfigDict({"seed": seed, "cache_dir": str(cache_dir), "demo": {
         "num_trajectories": scale.num_trajectories, "image_size": scale.image_size,
-        "atomic_steps": scale.atomic_steps}})
+        "atomic_steps": scale.atomic_steps, "augment": scale.augment_variant}})
 
 
 def augment_config(scale: scales.Scale, augmentation: arms_lib.Augmentation, root: Path, src: Path,

@@ -1,11 +1,12 @@
 """The scripted explorer: generic, collision-avoiding driving that knows nothing of language.
 
-It picks a leg (approach an object and sometimes wait in front of it, pass beside one, drive along a
-structure such as a wall, the windows or a corridor, or head for a far free spot), plans it with the
-privileged planner, tracks it with pure pursuit at the nominal speed, and repeats. What the robot does
-is thus strongly tied to what it sees (it drives toward objects, along walls, down corridors, around
-corners), as in real unlabeled robot data, and its speed is explained by what it sees: it slows only to
-turn and stops only in front of what it approached.
+It picks a leg (approach an object, pass beside one, drive along a structure such as a wall, the windows
+or a corridor, or head for a far free spot), plans it with the privileged planner, tracks it with pure
+pursuit at the nominal speed, and repeats. What the robot does is thus strongly tied to what it sees (it
+drives toward objects, along walls, down corridors, around corners), as in real unlabeled robot data,
+and its speed is explained by what it sees: it slows only to turn, and it stops once, at the end, in
+front of the object its last leg approached. It never waits mid-way: a chunk that stands and then drives
+on teaches a policy to stand where it is, and standing shows it the same frame again, so it never leaves.
 """
 
 from __future__ import annotations
@@ -30,7 +31,6 @@ class ExplorerConfig:
     speed: float = NOMINAL_SPEED  # m/s
     max_turn_rate: float = 1.6  # rad/s
     lookahead: float = 0.6  # metres along the path
-    pause_probability: float = 0.5  # of waiting 2-6 frames in front of an approached object
     along_probability: float = 0.25  # of a leg that follows a structure's guide line
 
     def __post_init__(self) -> None:
@@ -48,7 +48,7 @@ def _random_free_pose(planner: Planner, rng: np.random.Generator, clearance: flo
 
 def _choose_leg(world: World, planner: Planner, rng: np.random.Generator, pose: np.ndarray,
                 config: ExplorerConfig, approach: bool = False) -> tuple[np.ndarray, bool]:
-    """A planned leg (P, 2) from `pose` and whether it approaches an object (the robot may wait there).
+    """A planned leg (P, 2) from `pose` and whether it approaches an object.
 
     With `approach`, the leg approaches an object whatever the draw.
     """
@@ -59,7 +59,7 @@ def _choose_leg(world: World, planner: Planner, rng: np.random.Generator, pose: 
         return planner.plan_route(pose, [Goal.at(point, 0.3) for point in guide]), False
     choice = 0.0 if approach else rng.random()
     obj = world.objects[rng.integers(len(world.objects))]
-    if choice < 0.45:  # approach an object and stop in front of it, where the benchmark counts it as reached
+    if choice < 0.45:  # approach an object, to where the benchmark counts it as reached
         return planner.plan(pose[:2], Goal.near(obj.id, 0.25, 0.4)), True
     if choice < 0.75:  # pass beside an object
         angle = rng.uniform(-np.pi, np.pi)
@@ -126,8 +126,6 @@ def explore(world: World, rng: np.random.Generator, config: ExplorerConfig | Non
         pose = poses[-1]
         arrived = approach and reached
         failures += last and not arrived
-        if arrived and not last and rng.random() < config.pause_probability:
-            poses += [pose] * int(rng.integers(2, 7))
     halt = min(int(rng.integers(ACTION_HORIZON + 2, ACTION_HORIZON + 7)), frames // 2)
     trajectory = np.array((poses + [pose] * halt)[-frames:])
     trajectory[:, 2] = geometry.wrap_angle(trajectory[:, 2])

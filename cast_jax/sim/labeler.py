@@ -151,7 +151,12 @@ class OracleLabeler:
         return ac.command_for_motion(self.yaws[end] - self.yaws[frame], travel)
 
     def counterfactuals(self, frame: int) -> list[Counterfactual]:
-        """Feasible alternatives at `frame`, one per atomic command other than the executed one."""
+        """Feasible alternatives at `frame`, one per atomic command other than the executed one.
+
+        Stopping is an alternative only in front of something to stop at: "stop here" in open space would be
+        offered at every decision point, a quarter of all counterfactuals, each teaching that the frame in
+        view is a place to stand whatever the task (a policy that stands sees the same frame again).
+        """
         if not 0 <= frame < len(self.yaws):
             raise ValueError(f"frame {frame} outside [0, {len(self.yaws)})")
         pose, executed = self.pose(frame), self.executed_command(frame)
@@ -163,10 +168,12 @@ class OracleLabeler:
             path = primitive_path(pose, command, self.scene.waypoint_spacing)
             if self.world.clearance(path).min() < ROBOT_RADIUS:
                 continue  # that motion would collide here
-            out.append(Counterfactual(command, self._phrase(command, visible, pose)))
+            phrase = self._phrase(command, visible, pose)
+            if phrase is not None:
+                out.append(Counterfactual(command, phrase))
         return out
 
-    def _phrase(self, command: AtomicCommand, visible: list, pose: np.ndarray) -> str:
+    def _phrase(self, command: AtomicCommand, visible: list, pose: np.ndarray) -> str | None:
         """The instruction a command starts, grounded in what is in view, task-level where it can be.
 
         The paper's VLM answers with instructions a person would give ("turn right at the orange table",
@@ -174,7 +181,7 @@ class OracleLabeler:
         is the goal of a turn or a veer ("move to the red chair"), an object ahead is passed on the side a veer
         goes ("move to the left of the pillar") or is the goal of going forward, and a structure running beside
         the robot is followed ("move along the glass wall on the left"). Only where nothing fits does the
-        instruction fall back to the command itself.
+        instruction fall back to the command itself; a stop with nothing in front of it is no instruction (None).
         """
         def first(condition) -> str | None:
             return next((self.world.reference(o) for o, b, d in visible if condition(b, d)), None)
@@ -199,7 +206,7 @@ class OracleLabeler:
                 return f"move to {ref}"
             return self._structure_alongside(pose, lambda lateral: abs(lateral) <= ALONG_NEAR) or "go straight ahead"
         ref = first(lambda b, d: abs(b) < 0.5 and d < 1.5)
-        return f"stop in front of {ref}" if ref else "stop here"
+        return f"stop in front of {ref}" if ref else None
 
     def _structure_alongside(self, pose: np.ndarray, lateral_ok) -> str | None:
         """The instruction to follow a structure (with members: walls, windows, a hedge, rows of chairs) whose

@@ -32,18 +32,16 @@ def test_long_recordings_end_with_a_whole_chunk_of_standing(room):
         assert np.all(np.isfinite(poses))
 
 
-def test_approaches_stop_where_the_benchmark_counts_the_object_reached():
-    """The explorer stands only after approaching an object (mid-way and at the end), within the detectors'
-    reach distance of it."""
-    waits = []
+def test_the_robot_stands_once_at_the_end_where_the_benchmark_counts_the_object_reached():
+    """No waits mid-way (a chunk that stands and then drives on would teach standing anywhere): the robot stands
+    only at the end, after approaching an object, within the detectors' reach distance of it."""
+    ends = []
     for kind in ("office", "kitchen", "park"):
         for seed in range(2):
             world = generate_world(kind, seed)
-            config = ExplorerConfig(min_frames=120, max_frames=120, pause_probability=1.0)
-            poses = explore(world, np.random.default_rng(seed), config)
+            poses = explore(world, np.random.default_rng(seed), ExplorerConfig(min_frames=120, max_frames=120))
             still = np.all(np.diff(poses, axis=0) == 0, axis=1)
             starts = [i for i in range(len(still)) if still[i] and (i == 0 or not still[i - 1])]
-            assert starts and still[starts[-1]:].all()  # the recording ends standing ...
-            waits += [min(float(o.distance(poses[i: i + 1, :2])[0]) for o in world.objects) for i in starts]
-    assert len(waits) >= 9  # ... and pauses on the way
-    assert max(waits) <= REACH_DISTANCE, waits
+            assert len(starts) == 1 and still[starts[0]:].all(), starts
+            ends.append(min(float(o.distance(poses[-1:, :2])[0]) for o in world.objects))
+    assert max(ends) <= REACH_DISTANCE, ends

@@ -62,12 +62,20 @@ def test_counterfactuals_exclude_executed_and_are_feasible(room):
     cfs = lab.counterfactuals(0)
     commands = [c.command for c in cfs]
     assert AtomicCommand.GO_FORWARD not in commands and len(set(commands)) == len(commands)
-    assert {AtomicCommand.TURN_LEFT, AtomicCommand.TURN_RIGHT, AtomicCommand.STOP} <= set(commands)
+    assert {AtomicCommand.TURN_LEFT, AtomicCommand.TURN_RIGHT} <= set(commands)
+    assert AtomicCommand.STOP not in commands  # nothing ahead to stop at: open space is no place to stand
     # Facing the east wall 0.5 m away, going forward would collide.
     positions, yaws = np.full((12, 2), [8.5, 0.0]), np.zeros(12)
     wall = labeler_for(room, positions, yaws)
     assert wall.executed_command(0) == AtomicCommand.STOP
     assert AtomicCommand.GO_FORWARD not in [c.command for c in wall.counterfactuals(0)]
+
+
+def test_a_stop_is_offered_in_front_of_an_object(room):
+    near = labeler_for(room, *straight((3.6, 0.0), (4.5, 0.0), n=6))  # driving at the bin, 1.4 m ahead
+    assert near.executed_command(0) == AtomicCommand.GO_FORWARD
+    phrases = {c.command: c.instruction for c in near.counterfactuals(0)}
+    assert phrases[AtomicCommand.STOP] == "stop in front of the garbage bin"
 
 
 def test_counterfactual_grounding(room):

@@ -24,7 +24,7 @@ def test_demo_runs_end_to_end(session_dirs, tmp_path):
                          timeout=600)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "augmented with the oracle" in out.stdout and "] done; results in" in out.stdout
-    data = tmp_path / "cache" / "demo" / f"v{demo.DATA_VERSION}_n4_s0_px64_a2"
+    data = tmp_path / "cache" / "demo" / f"v{demo.DATA_VERSION}_n4_s0_px64_a2_demo"
     assert (data / "augmented" / "report.md").is_file()  # the counterfactuals came from the pipeline
     assert (data / "atomic" / "checkpoints").is_dir()  # ... drawn by the atomic policy trained here
     table = out.stdout[out.stdout.index("task "):]
