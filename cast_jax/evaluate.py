@@ -4,7 +4,9 @@
         [--seed=S] [--decoding=argmax|median]
 
 NAME is a built-in policy (oracle, forward, random); a directory is a trained checkpoint, loaded
-with `cast_jax.policies.load`; `hierarchical:ATOMIC_WORKDIR` is the paper's pi_a + planning baseline,
+with `cast_jax.policies.load`; ws://HOST:PORT is a policy served by `python -m cast_jax.serve` (the same
+results as its workdir in-process; the token, if the server needs one, from $CAST_JAX_SERVE_TOKEN);
+`hierarchical:ATOMIC_WORKDIR` is the paper's pi_a + planning baseline,
 the atomic policy of that atomic-policy run driven by a privileged command chooser
 (`cast_jax.policies.HierarchicalPolicy`). Writes DIR/results.json, DIR/results.md and
 DIR/maps/<task>.png and prints the success table.
@@ -13,6 +15,7 @@ DIR/maps/<task>.png and prints the success table.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -33,6 +36,8 @@ class UnknownPolicyError(InputError, ValueError):
 
 
 HIERARCHICAL = "hierarchical:"  # --policy=hierarchical:ATOMIC_WORKDIR
+SERVED = ("ws://", "wss://")  # --policy=ws://HOST:PORT, a running python -m cast_jax.serve
+TOKEN_ENV = "CAST_JAX_SERVE_TOKEN"
 
 
 def resolve_policy(name_or_path: str, decoding: str | None = None) -> ActFn:
@@ -42,6 +47,11 @@ def resolve_policy(name_or_path: str, decoding: str | None = None) -> ActFn:
         return BUILTIN_POLICIES[name_or_path]()
     if name_or_path.startswith(HIERARCHICAL):
         return _hierarchical(name_or_path[len(HIERARCHICAL):])
+    if name_or_path.startswith(SERVED):
+        if decoding is not None:
+            raise cli.UsageError("--decoding applies to a checkpoint folder; a served policy decodes as its "
+                                 "server does")
+        return ServedPolicy(name_or_path)
     path = Path(name_or_path)
     if not path.is_dir():
         found = "a file, not a checkpoint folder" if path.exists() else "no such checkpoint folder"
@@ -60,6 +70,26 @@ def resolve_policy(name_or_path: str, decoding: str | None = None) -> ActFn:
         return loaded.act(image, instruction)
 
     return act
+
+
+class ServedPolicy:
+    """A served policy as the benchmark calls it: (image, instruction) -> chunk through `cast_jax.client`; an
+    atomic policy with context frames gets the benchmark's frames and mask (`context`, see cast_jax.sim.policies)."""
+
+    def __init__(self, url: str):
+        from cast_jax.client import PolicyClient
+
+        try:
+            self.client = PolicyClient.from_url(url, api_key=os.environ.get(TOKEN_ENV) or None,
+                                                 reconnect_timeout=10.0)
+        except ValueError as err:
+            raise UnknownPolicyError(f"--policy={url}: {err}") from None
+        except ConnectionError as err:
+            raise UnknownPolicyError(f"--policy={url}: {err}; start one with python -m cast_jax.serve") from None
+        self.context = int(self.client.metadata.get("context", 1))
+
+    def __call__(self, image: np.ndarray, instruction: str, image_mask: np.ndarray | None = None) -> np.ndarray:
+        return self.client.act(image, instruction, image_mask=image_mask)
 
 
 def _hierarchical(workdir: str) -> ActFn:
@@ -82,8 +112,8 @@ def _hierarchical(workdir: str) -> ActFn:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy", required=True,
-                        help=f"{' | '.join(BUILTIN_POLICIES)}, a checkpoint directory, or "
-                             "hierarchical:ATOMIC_WORKDIR (pi_a + planning)")
+                        help=f"{' | '.join(BUILTIN_POLICIES)}, a checkpoint directory, ws://HOST:PORT (a served "
+                             "policy), or hierarchical:ATOMIC_WORKDIR (pi_a + planning)")
     parser.add_argument("--out", required=True, help="new or empty output folder")
     parser.add_argument("--tasks", default=None,
                         help="comma-separated task names, world kinds or categories (default: all)")

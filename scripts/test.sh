@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # Set-up command 2: install with the test extras and run the whole suite (slow end-to-end tests included).
 source "$(dirname "$0")/env.sh" dev,parity,vlm
+# openpi's client, for the compatibility test only: it pins numpy < 2, so it is installed without its dependencies.
+pip install -q --no-deps openpi-client==0.1.2
 ruff check .
 python -m pytest -n 2 "$@"

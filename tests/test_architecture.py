@@ -21,10 +21,15 @@ SOURCE = Path(__file__).resolve().parents[1] / PACKAGE
 # The root package's entry covers only its own __init__ (as a prefix it would cover everything).
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["cast_jax", "cast_jax.errors", "cast_jax.atomic_commands", "cast_jax.cli"]),
+    # What a robot's computer runs: the serving wire format and the light client (numpy, websockets, msgpack).
+    ("wire", ["cast_jax.serving", "cast_jax.serving.protocol", "cast_jax.client"]),
     ("libraries", ["cast_jax.tokenizers", "cast_jax.models", "cast_jax.weights", "cast_jax.data",
                    "cast_jax.augment.decompose"]),
     ("sim", ["cast_jax.sim"]),
     ("policies", ["cast_jax.policies"]),
+    # The policy server (over the policies' own act) and the robot-side loop (client + the sim's PD controller).
+    ("serving", ["cast_jax.serving.batcher", "cast_jax.serving.runner", "cast_jax.serving.server", "cast_jax.serve",
+                 "cast_jax.robot_loop"]),
     ("tasks", ["cast_jax.tasks"]),
     ("train", ["cast_jax.train"]),
     # The CAST pipeline: atomic-policy sampling, oracle/VLM labels from sim, configs loaded like the trainer's.

@@ -48,6 +48,7 @@ class VLAPolicy:
         self.encoder = PromptEncoder(self.tokenizer)
         self.normalizations = maps_from_json(metadata["action_normalization"])
         self.params = params
+        self.metres_per_unit: float | None = metadata.get("metres_per_unit")  # metres per raw action unit
         names = list(self.normalizations)
         if dataset is None and len(names) > 1:
             dataset = names[0]  # the first training dataset, unless the caller says which robot this is
