@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from cast_jax import cli
+from cast_jax import cli, fs
 from cast_jax.errors import InputError
 from cast_jax.policies import vla as vla_policy
 from cast_jax.policies.checkpoint import open_run
@@ -25,10 +25,20 @@ class ExportError(InputError, ValueError):
     """A workdir that cannot be exported (no checkpoint, not a VLA run) or a --push_to_hub that cannot run."""
 
 
-def export(workdir: str, out: str, step: int | None = None, dtype: str | None = None) -> Path:
-    """Writes the HF directory for `step` (default: latest) of the run in `workdir`; returns its path."""
+def export(workdir: str, out: str, step: int | None = None, dtype: str | None = None) -> Path | str:
+    """Writes the HF directory for `step` (default: latest) of the run in `workdir`; returns its path.
+
+    A remote `out` (gs://...) is checked for write access first, then the directory is written in a local
+    temporary folder (safetensors writes local files only) and copied there file by file.
+    """
     import tempfile
 
+    if fs.is_remote(out):
+        fs.check_writable(out, "--out")
+        with tempfile.TemporaryDirectory() as local:
+            export(workdir, local, step, dtype)
+            fs.copy_tree(local, out)
+        return out
     from cast_jax.weights import save_hf
 
     run = open_run(workdir, step)
@@ -71,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dtype", default=None, help="stored dtype, e.g. bfloat16 (default: as trained)")
     parser.add_argument("--push_to_hub", default="", help="also upload to this Hugging Face repo")
     args = parser.parse_args(argv)
+    if args.push_to_hub and fs.is_remote(args.out):
+        raise ExportError(f"--push_to_hub uploads a local folder; --out={args.out} is remote: export to a local "
+                          "--out to push")
     dst = export(args.workdir, args.out, args.step, args.dtype)
     print(f"wrote {dst}")
     if args.push_to_hub:

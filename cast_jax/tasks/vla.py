@@ -24,6 +24,7 @@ import numpy as np
 import optax
 from etils import epath
 
+from cast_jax import fs
 from cast_jax.data.batches import TokenizerSpec, VLABatch
 from cast_jax.data.normalization import ActionNormalization, maps_from_json, maps_to_json
 from cast_jax.data.schema import BRANCH_NAMES
@@ -100,6 +101,15 @@ class VLATask:
             raise ConfigError("this config needs:\n  " + "\n  ".join(missing) + f"\n{DEMO_HINT}")
         if c.data.source not in ("synthetic", "rlds"):
             raise ConfigError(f"config.data.source={c.data.source!r}: expected 'synthetic' or 'rlds'")
+        # Remote inputs (gs://...) are reached here, before any compute: a missing object or a bucket without
+        # permission fails now, naming the path, not after the model is built.
+        if c.init_from and not self.resumed:
+            from cast_jax.weights import detect_format
+
+            if detect_format(c.init_from) == "big_vision":
+                fs.check_file(c.init_from, "config.init_from")
+        if c.data.source == "rlds":
+            fs.check_dir(c.data.data_dir, "config.data.data_dir")
         self.text_tokenizer  # noqa: B018  (loads and checks the tokenizer file)
 
     def _trained_tokenizer(self) -> bytes:
@@ -118,10 +128,11 @@ class VLATask:
     def text_tokenizer(self) -> TextTokenizer:
         """The sentencepiece tokenizer, loaded on first use (a dry run never needs the file)."""
         if self._tokenizer_bytes is None:
-            path = Path(self.config.tokenizer.path).expanduser()
-            if not path.is_file():
-                raise ConfigError(f"config.tokenizer.path={str(path)!r}: no such file. {DEMO_HINT}")
-            self._tokenizer_bytes = path.read_bytes()
+            path = self.config.tokenizer.path  # local or remote (gs://...)
+            if not fs.is_remote(path) and not Path(path).expanduser().is_file():
+                raise ConfigError(f"config.tokenizer.path={path!r}: no such file. {DEMO_HINT}")
+            fs.check_file(path, "config.tokenizer.path")
+            self._tokenizer_bytes = fs.read_bytes(path)
         tokenizer = TextTokenizer(self._tokenizer_bytes)
         base = getattr(self, "model_config", None)
         if base is not None and tokenizer.vocab_size != base.vocab.base_size:

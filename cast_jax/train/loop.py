@@ -12,6 +12,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
+from cast_jax import fs
 from cast_jax.errors import ConfigError
 from cast_jax.policies.checkpoint import inference_params_key, restore_meta
 from cast_jax.tasks.base import Batch, Task, build_task
@@ -114,6 +115,8 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
     if not config.workdir:
         raise ConfigError("config.workdir is empty: set --config.workdir=DIR (a local path or gs:// URL)")
     optimizer_lib.learning_rate_schedule(config.optimizer, config.num_steps)  # validates the schedule's fields
+    # A gs:// workdir in a bucket this machine may not write to fails here, naming it, before anything is built.
+    fs.check_writable(config.workdir, "config.workdir")
     manager = checkpoints.make_manager(config.workdir, config.checkpoint)
     latest = manager.latest_step()
     metadata, meta = None, None

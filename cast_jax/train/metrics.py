@@ -17,6 +17,8 @@ import ml_collections
 from etils import epath
 from tqdm import tqdm
 
+from cast_jax import fs
+
 # Dense bf16 peak FLOP/s per device, for the MFU estimate (override with config.metrics.peak_flops).
 PEAK_FLOPS = {
     "TPU v4": 275e12,
@@ -112,7 +114,8 @@ class MetricWriter:
             return
         root = epath.Path(workdir)
         root.mkdir(parents=True, exist_ok=True)
-        self._jsonl = (root / "metrics.jsonl").open("a")
+        # tf.io.gfile's GFile for a remote workdir: epath's open() of a gs:// path is a context manager only.
+        self._jsonl = fs.open_file(fs.join(workdir, "metrics.jsonl"), "a")
         if resumed_from is not None:
             self._truncate_note(resumed_from)
         if config.metrics.tensorboard:

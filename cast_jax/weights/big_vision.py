@@ -1,7 +1,9 @@
 """big_vision checkpoints: one .npz with flat "/"-joined keys under ``params/``, scanned layers stacked.
 
 Arrays are read lazily (a header first, the data when asked for). bfloat16 arrays are stored by numpy as
-the 2-byte void type 'V2' and re-viewed as bfloat16 on reading.
+the 2-byte void type 'V2' and re-viewed as bfloat16 on reading. The file may be remote (gs://...): the zip is
+read through a seekable file object (cast_jax.fs), so only the central directory, the headers and then one
+array at a time cross the network; an 11 GB checkpoint is never held in memory or copied whole.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import ml_dtypes
 import numpy as np
 from tqdm import tqdm
 
+from cast_jax import fs
 from cast_jax.models.gemma import GemmaConfig
 from cast_jax.models.paligemma import PaliGemmaConfig
 from cast_jax.models.siglip import SigLIPConfig
@@ -39,25 +42,28 @@ def _read_header(zf: zipfile.ZipFile, member: str) -> tuple[Shape, np.dtype]:
     return tuple(shape), _stored_dtype(dtype)
 
 
-def _read_array(path: Path, member: str) -> np.ndarray:
-    with zipfile.ZipFile(path) as zf, zf.open(member) as f:
+def _read_array(path: str, member: str) -> np.ndarray:
+    with fs.open_file(path, "rb") as raw, zipfile.ZipFile(raw) as zf, zf.open(member) as f:
         array = np.lib.format.read_array(f, allow_pickle=False)
     return array.view(_BF16) if array.dtype == np.dtype("V2") else array
 
 
 def read_npz(path: str | Path) -> dict[str, LazyTensor]:
-    """A big_vision .npz -> our path -> LazyTensor (keys without `params/`), reading only the headers.
+    """A big_vision .npz (local or remote) -> our path -> LazyTensor (keys without `params/`), reading only
+    the headers.
 
     Raises:
       CheckpointError: the file is not a readable .npz (e.g. truncated), or holds no `params/` keys.
     """
-    path = Path(path)
+    path = str(path)
     try:
-        with zipfile.ZipFile(path) as zf:
+        with fs.open_file(path, "rb") as raw, zipfile.ZipFile(raw) as zf:
             members = [m for m in zf.namelist() if m.endswith(".npy")]
             headers = {m: _read_header(zf, m) for m in members}
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
         raise CheckpointError(f"{path}: not a readable .npz file (truncated or not a zip of arrays): {e}") from e
+    except Exception as e:  # a remote filesystem's own errors (tf.errors.*): denied, gone mid-read
+        raise CheckpointError(f"{path}: cannot be read ({type(e).__name__}: {e})") from e
     keys = {m[: -len(".npy")]: m for m in members}
     foreign = sorted(k for k in keys if not k.startswith(PREFIX))
     if foreign or not keys:

@@ -13,6 +13,7 @@ from typing import Any
 
 import jax
 
+from cast_jax import fs
 from cast_jax.models.paligemma import PaliGemmaConfig
 from cast_jax.tokenizers.action import BinActionTokenizer
 from cast_jax.tokenizers.vocab import VocabLayout
@@ -28,7 +29,7 @@ BIG_VISION, HF = "big_vision", "hf"
 class Checkpoint:
     """A checked checkpoint, fitted to `config`; tensors (our paths) are read when loaded."""
 
-    path: Path
+    path: Path | str  # a str for a remote URL
     format: str
     config: PaliGemmaConfig
     tensors: dict[str, LazyTensor]
@@ -42,15 +43,19 @@ class Checkpoint:
 
 
 def detect_format(path: str | Path) -> str:
-    """A .npz file is big_vision; a directory with config.json is HF."""
-    path = Path(path)
-    if path.is_file() and path.suffix == ".npz":
-        return BIG_VISION
-    if path.is_dir() and (path / hf.CONFIG).is_file():
-        return HF
-    if path.is_dir():
+    """A .npz file is big_vision; a directory with config.json is HF. Local or remote (gs://...)."""
+    try:
+        if str(path).endswith(".npz") and fs.isfile(path):
+            return BIG_VISION
+        is_dir = fs.isdir(path)
+        if is_dir and fs.isfile(fs.join(path, hf.CONFIG)):
+            return HF
+        present = is_dir or fs.exists(path)
+    except Exception as e:  # a remote filesystem's errors: no permission on the bucket, no credentials
+        raise CheckpointError(f"{path}: cannot be read ({type(e).__name__}: {e})") from e
+    if is_dir:
         raise CheckpointError(f"{path}: not a Hugging Face PaliGemma directory (no {hf.CONFIG})")
-    if not path.exists():
+    if not present:
         raise CheckpointError(f"{path}: no such file or directory")
     raise CheckpointError(f"{path}: unknown checkpoint format (expected a .npz file or an HF directory)")
 
@@ -92,8 +97,8 @@ def open_checkpoint(
       CheckpointError: unreadable or foreign files, missing / unexpected / wrongly shaped tensors, a
         vocabulary smaller than the checkpoint's.
     """
-    path = Path(path)
     fmt = detect_format(path)
+    path = str(path) if fs.is_remote(path) else Path(path)
     action = None
     if fmt == BIG_VISION:
         stored = big_vision.read_npz(path)
@@ -111,7 +116,7 @@ def open_checkpoint(
         if config is None:
             config = _with_vocab(directory.config, num_action_tokens)
         else:
-            _check_same_model(str(path / hf.CONFIG), directory.config, config)
+            _check_same_model(fs.join(path, hf.CONFIG), directory.config, config)
         expected = expected_shapes(config)
         found = {k: t.shape for k, t in directory.tensors.items()}
         check_keys_and_shapes(str(path), mapping.hf_shapes(expected), found,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from safetensors import safe_open
 from safetensors.numpy import save_file
 from tqdm import tqdm
 
+from cast_jax import fs
 from cast_jax.models.gemma import GemmaConfig
 from cast_jax.models.paligemma import PaliGemmaConfig
 from cast_jax.models.siglip import LAYER_NORM_EPS, SigLIPConfig
@@ -26,7 +28,7 @@ from cast_jax.tokenizers.vocab import VocabLayout
 from cast_jax.weights import mapping
 from cast_jax.weights.errors import CheckpointError
 from cast_jax.weights.hf_tokenizer import write_tokenizer
-from cast_jax.weights.tree import LazyTensor
+from cast_jax.weights.tree import LazyTensor, Shape
 
 CONFIG = "config.json"
 SINGLE = "model.safetensors"
@@ -130,7 +132,7 @@ def config_from_hf(d: Mapping[str, Any], *, source: str, num_action_tokens: int 
 class HFDirectory:
     """What an HF directory holds: tensors by canonical HF name (lazy), its config and action tokenizer."""
 
-    path: Path
+    path: Path | str  # a str for a remote URL
     tensors: dict[str, LazyTensor]
     config: PaliGemmaConfig
     action_tokenizer: BinActionTokenizer | None
@@ -143,19 +145,37 @@ class HFDirectory:
         return self.action_tokenizer.first_token_id + self.action_tokenizer.num_bins
 
 
-def _shard_files(path: Path) -> list[Path]:
-    if (path / INDEX).is_file():
+def _shard_files(path: str) -> list[str]:
+    index, single = fs.join(path, INDEX), fs.join(path, SINGLE)
+    if fs.isfile(index):
         try:
-            weight_map = json.loads((path / INDEX).read_text())["weight_map"]
+            weight_map = json.loads(fs.read_text(index))["weight_map"]
         except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise CheckpointError(f"{path / INDEX}: not a safetensors index (no weight_map): {e}") from e
-        files = sorted({path / f for f in weight_map.values()})
-        missing = [str(f) for f in files if not f.is_file()]
+            raise CheckpointError(f"{index}: not a safetensors index (no weight_map): {e}") from e
+        files = sorted({fs.join(path, f) for f in weight_map.values()})
+        missing = [f for f in files if not fs.isfile(f)]
         if missing:
-            raise CheckpointError(f"{path / INDEX} names shard(s) that do not exist: {missing}")
+            raise CheckpointError(f"{index} names shard(s) that do not exist: {missing}")
         return files
-    if (path / SINGLE).is_file():
-        return [path / SINGLE]
+    if fs.isfile(single):
+        return [single]
+    raise CheckpointError(f"{path}: no {SINGLE} or {INDEX}")
+
+
+def _shard_files(path: str) -> list[str]:
+    index, single = fs.join(path, INDEX), fs.join(path, SINGLE)
+    if fs.isfile(index):
+        try:
+            weight_map = json.loads(fs.read_text(index))["weight_map"]
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise CheckpointError(f"{index}: not a safetensors index (no weight_map): {e}") from e
+        files = sorted({fs.join(path, f) for f in weight_map.values()})
+        missing = [f for f in files if not fs.isfile(f)]
+        if missing:
+            raise CheckpointError(f"{index} names shard(s) that do not exist: {missing}")
+        return files
+    if fs.isfile(single):
+        return [single]
     raise CheckpointError(f"{path}: no {SINGLE} or {INDEX}")
 
 
@@ -163,62 +183,99 @@ _SAFETENSORS_DTYPES = {"F32": np.dtype(np.float32), "F16": np.dtype(np.float16),
                        "BF16": np.dtype(ml_dtypes.bfloat16)}
 
 
-def _lazy(file: Path, name: str, handle: Any) -> LazyTensor:
-    view = handle.get_slice(name)
-    if view.get_dtype() not in _SAFETENSORS_DTYPES:
-        raise CheckpointError(f"{file}: tensor {name} has dtype {view.get_dtype()}; expected a float type")
+def _checked_dtype(file: str, name: str, dtype: str) -> np.dtype:
+    if dtype not in _SAFETENSORS_DTYPES:
+        raise CheckpointError(f"{file}: tensor {name} has dtype {dtype}; expected a float type")
+    return _SAFETENSORS_DTYPES[dtype]
 
-    def load() -> np.ndarray:
-        with safe_open(file, framework="np") as f:
-            return f.get_tensor(name)
 
-    return LazyTensor(tuple(view.get_shape()), _SAFETENSORS_DTYPES[view.get_dtype()], load)
+def _local_tensors(file: str) -> dict[str, LazyTensor]:
+    """name -> LazyTensor of a local safetensors file (safetensors memory-maps it)."""
+    out = {}
+    with safe_open(file, framework="np") as handle:
+        for name in handle.keys():  # noqa: SIM118 (a safe_open handle is not a mapping)
+            view = handle.get_slice(name)
+
+            def load(name: str = name) -> np.ndarray:
+                with safe_open(file, framework="np") as f:
+                    return f.get_tensor(name)
+
+            out[name] = LazyTensor(tuple(view.get_shape()), _checked_dtype(file, name, view.get_dtype()), load)
+    return out
+
+
+def _remote_tensors(file: str) -> dict[str, LazyTensor]:
+    """The same for a remote file, streamed: the header (8-byte little-endian length, then JSON) first, each
+    tensor's byte range [begin, end) after it when loaded. safetensors itself can only open local files."""
+    with fs.open_file(file, "rb") as f:
+        (length,) = struct.unpack("<Q", f.read(8))
+        if length > 100 * 2**20:
+            raise ValueError(f"header of {length} bytes")
+        header = json.loads(f.read(length))
+    base = 8 + length
+    out = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        dtype, shape = _checked_dtype(file, name, info["dtype"]), tuple(info["shape"])
+        begin, end = info["data_offsets"]
+
+        def load(begin: int = begin, end: int = end, dtype: np.dtype = dtype, shape: Shape = shape) -> np.ndarray:
+            with fs.open_file(file, "rb") as f:
+                f.seek(base + begin)
+                data = f.read(end - begin)
+            return np.frombuffer(data, dtype).reshape(shape)
+
+        out[name] = LazyTensor(shape, dtype, load)
+    return out
 
 
 def read_hf_dir(path: str | Path) -> HFDirectory:
-    """Opens an HF PaliGemma directory, reading only the headers of its safetensors files.
+    """Opens an HF PaliGemma directory (local or remote), reading only the headers of its safetensors files.
 
     The tied output head, when stored, is checked against the embedding when the embedding is loaded.
     """
-    path = Path(path)
-    if not (path / CONFIG).is_file():
+    path = str(path)
+    config_file, action_file = fs.join(path, CONFIG), fs.join(path, ACTION_TOKENIZER)
+    if not fs.isfile(config_file):
         raise CheckpointError(f"{path}: not a Hugging Face PaliGemma directory (no {CONFIG})")
     try:
-        d = json.loads((path / CONFIG).read_text())
+        d = json.loads(fs.read_text(config_file))
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path / CONFIG}: not valid JSON: {e}") from e
+        raise CheckpointError(f"{config_file}: not valid JSON: {e}") from e
     action = None
-    if (path / ACTION_TOKENIZER).is_file():
-        action = BinActionTokenizer.load(path / ACTION_TOKENIZER)
-    config = config_from_hf(d, source=str(path / CONFIG), num_action_tokens=action.num_bins if action else 0)
+    if fs.isfile(action_file):
+        action = BinActionTokenizer.from_dict(json.loads(fs.read_text(action_file)))
+    config = config_from_hf(d, source=config_file, num_action_tokens=action.num_bins if action else 0)
     if action is not None and action.first_token_id != config.vocab.first_action_id:
         raise CheckpointError(
-            f"{path / ACTION_TOKENIZER}: first_token_id {action.first_token_id} does not follow <image> = "
+            f"{action_file}: first_token_id {action.first_token_id} does not follow <image> = "
             f"{config.vocab.image_token_id} ({CONFIG} image_token_index)"
         )
     tensors: dict[str, LazyTensor] = {}
     heads: list[tuple[str, LazyTensor]] = []
     for file in _shard_files(path):
+        short = file.rpartition("/")[2]
         try:
-            with safe_open(file, framework="np") as handle:
-                for name in handle.keys():  # noqa: SIM118 (a safe_open handle is not a mapping)
-                    canonical = mapping.canonical_hf_name(name)
-                    if canonical in mapping.HF_TIED_HEADS:
-                        heads.append((f"{file.name}:{name}", _lazy(file, name, handle)))
-                    elif canonical in tensors:
-                        raise CheckpointError(f"{path}: tensor {canonical} is stored twice (as {name} in {file.name})")
-                    else:
-                        tensors[canonical] = _lazy(file, name, handle)
+            stored = _remote_tensors(file) if fs.is_remote(file) else _local_tensors(file)
         except CheckpointError:
             raise
         except Exception as e:  # safetensors raises its own error types for truncated or foreign files
             raise CheckpointError(f"{file}: not a readable safetensors file: {e}") from e
+        for name, tensor in stored.items():
+            canonical = mapping.canonical_hf_name(name)
+            if canonical in mapping.HF_TIED_HEADS:
+                heads.append((f"{short}:{name}", tensor))
+            elif canonical in tensors:
+                raise CheckpointError(f"{path}: tensor {canonical} is stored twice (as {name} in {short})")
+            else:
+                tensors[canonical] = tensor
     if heads and mapping.HF_EMBEDDING in tensors:
         tensors[mapping.HF_EMBEDDING] = _checked_tied(tensors[mapping.HF_EMBEDDING], heads, path)
-    return HFDirectory(path, tensors, config, action)
+    return HFDirectory(Path(path) if not fs.is_remote(path) else path, tensors, config, action)
 
 
-def _checked_tied(embedding: LazyTensor, heads: list[tuple[str, LazyTensor]], path: Path) -> LazyTensor:
+def _checked_tied(embedding: LazyTensor, heads: list[tuple[str, LazyTensor]], path: str) -> LazyTensor:
     def load() -> np.ndarray:
         table = embedding.load()
         for where, head in heads:
