@@ -207,7 +207,9 @@ def train(config: ml_collections.ConfigDict) -> dict[str, Any]:
             if preempted or step % config.save_interval == 0 or step == config.num_steps:
                 checkpoints.save(manager, step, state, config, metadata, stream.get_state(), force=preempted)
             if preempted:
-                log(f"preemption notice: saved step {step}; rerun the same command to resume")
+                # Every process says which step it saved (they agree: see checkpoints.PreemptionWatch).
+                who = f"process {jax.process_index()}: " if jax.process_count() > 1 else ""
+                print(f"{who}preemption notice: saved step {step}; rerun the same command to resume", flush=True)
                 break
     finally:
         progress.close()

@@ -18,6 +18,7 @@ from cast_jax.train import state as state_lib
 from cast_jax.train.loop import check_batch_sizes
 
 MiB = 2**20
+LARGEST = 5  # arrays listed by size at the end of the plan
 
 
 def _leaves_with_paths(tree):
@@ -50,7 +51,8 @@ def describe(config: ml_collections.ConfigDict, num_devices: int | None = None) 
              f"{'parameter':<72} {'shape':<24} {'dtype':<9} {'spec':<26} {'MiB/device':>10}"]
     n_params = n_trained = 0
     param_device = grad_device = 0
-    for path, x in _leaves_with_paths(abstract.params):
+    leaves = _leaves_with_paths(abstract.params)
+    for path, x in leaves:
         spec, total, per_device = layout(x)
         count = int(np.prod(x.shape, dtype=np.int64))
         n_params += count
@@ -74,6 +76,12 @@ def describe(config: ml_collections.ConfigDict, num_devices: int | None = None) 
               f"  total             {total / MiB:>10.1f}   = {total / 2**30:.2f} GiB, activations not included",
               f"  unsharded total   {_replicated_total(abstract, frozen) / MiB:>10.1f}"
               "   (what one device would hold without FSDP)"]
+    # The few arrays that decide whether the state fits: how each is split, and what one device keeps of it.
+    lines += ["", f"largest arrays ({LARGEST} of {len(leaves)}):"]
+    for path, x in sorted(leaves, key=lambda px: -int(np.prod(px[1].shape, dtype=np.int64)))[:LARGEST]:
+        spec, total_bytes, per_device = layout(x)
+        lines.append(f"  {path:<64} {tuple(x.shape)!s:<22} {tuple(spec)!s:<24} "
+                     f"{total_bytes / MiB:>9.1f} MiB -> {per_device / MiB:>8.1f} MiB/device")
     return "\n".join(lines)
 
 
