@@ -41,7 +41,10 @@ MIN_HALF_WIDTH = 3.0  # ... and at least this far around them (the chunks are a 
 def decision_points(kept_actions: Iterable[dict[str, Any]], count: int = FIGURES
                     ) -> list[tuple[str, int, list[dict[str, Any]]]]:
     """(trajectory, frame, its kept action rows) of the first decision point with two or more different
-    commands in each of the first `count` trajectories that have one (one per trajectory: varied pictures)."""
+    commands in each of the first `count` trajectories that have one (one per trajectory: varied pictures).
+
+    Overlapping windows share decision points and propose the same branch there again: a point's rows are one
+    per (command, instruction), the first by key."""
     by_point: dict[tuple[str, int], list[dict[str, Any]]] = collections.defaultdict(list)
     for row in kept_actions:
         by_point[row["trajectory"], row["frame"]].append(row)
@@ -49,7 +52,13 @@ def decision_points(kept_actions: Iterable[dict[str, Any]], count: int = FIGURES
     for t, b in sorted(by_point):
         if t not in chosen and len({r["command"] for r in by_point[t, b]}) >= 2:
             chosen[t] = b
-    return [(t, b, sorted(by_point[t, b], key=lambda r: r["key"])) for t, b in list(chosen.items())[:count]]
+    def distinct(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        first: dict[tuple[str, str], dict[str, Any]] = {}
+        for row in sorted(rows, key=lambda r: r["key"]):
+            first.setdefault((row["command"], row["instruction"]), row)
+        return list(first.values())
+
+    return [(t, b, distinct(by_point[t, b])) for t, b in list(chosen.items())[:count]]
 
 
 def _view(ax: Any, paths: Sequence[np.ndarray]) -> None:

@@ -153,8 +153,9 @@ def test_report_has_the_bound_and_pictures_and_is_rewritten_to_the_same_bytes(
 def test_figures_pick_the_first_point_with_two_different_commands_per_trajectory() -> None:
     from cast_jax.augment.figures import decision_points
 
-    def row(traj: str, frame: int, index: int, command: str) -> dict:
-        return {"key": f"{traj}:{frame}:{index}", "trajectory": traj, "frame": frame, "command": command}
+    def row(traj: str, frame: int, index: int, command: str, instruction: str = "") -> dict:
+        return {"key": f"{traj}:{frame}:{index}", "trajectory": traj, "frame": frame, "command": command,
+                "instruction": instruction or command}
 
     rows = [row("b/t", 3, 0, "turn left"), row("b/t", 3, 1, "stop"), row("a/t", 9, 0, "stop"),
             row("a/t", 9, 1, "stop"), row("a/t", 12, 0, "stop"), row("a/t", 12, 1, "turn left"),
@@ -164,3 +165,7 @@ def test_figures_pick_the_first_point_with_two_different_commands_per_trajectory
     assert [(t, b) for t, b, _ in points] == [("a/t", 5), ("b/t", 3)]
     assert [r["command"] for r in points[0][2]] == ["turn right", "go forward"]
     assert decision_points(rows, count=1) == points[:1]
+    # Overlapping windows propose the same branch at a shared frame: drawn and captioned once.
+    again = [row("a/t", 5, 2, "go forward"), row("a/t", 5, 3, "go forward", "move to the chair")]
+    assert [(r["command"], r["instruction"]) for r in decision_points(rows + again, count=1)[0][2]] == [
+        ("turn right", "turn right"), ("go forward", "go forward"), ("go forward", "move to the chair")]
