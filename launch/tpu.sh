@@ -93,8 +93,10 @@ case "$cmd" in
     # signals) and, once it ends, its exit code are left beside the logs.
     inner="cd $REMOTE_DIR && export PATH=$REMOTE_DIR/.venv/bin:\$PATH && { $job & echo \$! > $LOG_DIR/job.pid; \
       wait \$!; echo \$? > $LOG_DIR/job.rc; }"
+    # Only nohup goes to the background (`a && b &` would background the list, and its shell would hold the
+    # ssh session's output open until the job ends).
     "${GCLOUD[@]}" ssh "$name" "${COMMON[@]}" --worker=all --command="mkdir -p $LOG_DIR && \
-      rm -f $LOG_DIR/job.pid $LOG_DIR/job.rc && nohup bash -c $(printf '%q' "$inner") > $log 2>&1 < /dev/null &"
+      rm -f $LOG_DIR/job.pid $LOG_DIR/job.rc || exit 1; nohup bash -c $(printf '%q' "$inner") > $log 2>&1 < /dev/null &"
     echo "started on every worker of $name; logs: $log (launch/tpu.sh logs $name)"
     if [ "$wait" = 1 ]; then
       "${GCLOUD[@]}" ssh "$name" "${COMMON[@]}" --worker=0 --command="while [ ! -s $LOG_DIR/job.pid ]; do sleep 0.2; \

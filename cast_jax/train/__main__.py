@@ -40,24 +40,48 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, str, list[tuple
     return args, spec, overrides
 
 
+# JAX's default coordinator port; CAST_JAX_COORDINATOR_PORT moves it (several jobs sharing one set of hosts).
+DEFAULT_COORDINATOR_PORT = 8476
+
+
+def _tpu_workers() -> list[str]:
+    """Every worker's address where the environment names them (TPU VMs on GKE, the launcher's tests)."""
+    return [h for h in os.environ.get("TPU_WORKER_HOSTNAMES", "").split(",") if h]
+
+
 def _on_tpu_pod() -> bool:
     """Several TPU VM workers (set by the TPU runtime on every worker of a pod slice)."""
-    return len([h for h in os.environ.get("TPU_WORKER_HOSTNAMES", "").split(",") if h]) > 1
+    return len(_tpu_workers()) > 1
+
+
+def _cpu_only() -> bool:
+    return os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu"
 
 
 def initialize_distributed(args: argparse.Namespace) -> None:
     import jax
 
-    if args.coordinator_address or args.num_processes:
-        if not (args.coordinator_address and args.num_processes > 0 and args.process_id >= 0):
-            raise ConfigError("--coordinator_address, --num_processes and --process_id go together")
+    def explicit(address: str, num_processes: int, process_id: int) -> None:
         # CPU processes need a collectives implementation to talk over the network (only the CPU backend
         # reads this setting; accelerators use their own interconnect).
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        jax.distributed.initialize(coordinator_address=args.coordinator_address, num_processes=args.num_processes,
-                                   process_id=args.process_id)
+        jax.distributed.initialize(coordinator_address=address, num_processes=num_processes, process_id=process_id)
+
+    if args.coordinator_address or args.num_processes:
+        if not (args.coordinator_address and args.num_processes > 0 and args.process_id >= 0):
+            raise ConfigError("--coordinator_address, --num_processes and --process_id go together")
+        explicit(args.coordinator_address, args.num_processes, args.process_id)
     elif args.distributed or _on_tpu_pod():
-        jax.distributed.initialize()
+        workers = _tpu_workers()
+        if "TPU_WORKER_ID" in os.environ and len(workers) == 1:
+            return  # a single-host TPU VM: one process, nothing to form
+        if _cpu_only() and len(workers) > 1 and "TPU_WORKER_ID" in os.environ:
+            # CPU processes standing in for a pod's workers: JAX detects pods from the TPU runtime only, so
+            # the coordinator (worker 0) and this process's place come from the same variables it reads.
+            port = int(os.environ.get("CAST_JAX_COORDINATOR_PORT", DEFAULT_COORDINATOR_PORT))
+            explicit(f"{workers[0]}:{port}", len(workers), int(os.environ["TPU_WORKER_ID"]))
+        else:
+            jax.distributed.initialize()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -12,5 +12,5 @@ export PATH="$FAKE_GCLOUD_ROOT/bin:$PATH"
 export CAST_JAX_WORKER_VENV="${CAST_JAX_WORKER_VENV:-$_fake_repo/.venv}"
 export JAX_PLATFORMS=cpu XLA_FLAGS=--xla_force_host_platform_device_count=2
 export TPU_ZONE="${TPU_ZONE:-us-central2-b}"
-export RUNS="${RUNS:-$FAKE_GCLOUD_ROOT/bucket/runs}"
+export RUNS="$FAKE_GCLOUD_ROOT/bucket/runs"
 echo "fake gcloud in $FAKE_GCLOUD_ROOT (calls: calls.jsonl); RUNS=$RUNS"

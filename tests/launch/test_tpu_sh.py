@@ -18,7 +18,6 @@ from cast_jax.train import metrics
 
 REPO = Path(__file__).resolve().parents[2]
 VM = "cast-v4"
-pytestmark = pytest.mark.slow
 
 
 def walkthrough() -> str:
@@ -56,6 +55,7 @@ def rehearsal(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_readme_walkthrough_runs_as_written(rehearsal):
     text = (rehearsal / "stdout.txt").read_text()
     assert "source tests/launch/fake_env.sh" in (REPO / "README.md").read_text()
@@ -69,13 +69,14 @@ def test_readme_walkthrough_runs_as_written(rehearsal):
     assert not (rehearsal / "gcloud" / "tpus" / VM).exists()  # deleted
 
 
+@pytest.mark.slow
 def test_recorded_gcloud_commands(rehearsal):
     recorded = calls(rehearsal)
     verbs = [c[0] for c in recorded]
     assert verbs == ["create", "scp", "ssh", "describe", "ssh", "ssh", "describe", "scp", "scp", "ssh", "delete"]
     zone = "--zone=us-central2-b"
     assert recorded[0] == ["create", VM, zone, "--accelerator-type=v4-16", "--version=tpu-ubuntu2204-base"]
-    assert recorded[1][1:] == [f"{VM}:cast_jax.tar.gz", zone, "--worker=all"]
+    assert recorded[1][0] == "scp" and recorded[1][2:] == [f"{VM}:cast_jax.tar.gz", zone, "--worker=all"]
     prepare = recorded[2]
     assert prepare[:3] == ["ssh", VM, zone] and prepare[3] == "--worker=all"
     assert "tar -xzf cast_jax.tar.gz -C ~/cast_jax" in prepare[4] and "launch/worker_env.sh" in prepare[4]
@@ -99,6 +100,7 @@ def _wait_for_step(workdir: Path, step: int, timeout: float = 400) -> None:
     raise AssertionError(f"step {step} not reached in {timeout} s")
 
 
+@pytest.mark.slow
 def test_stop_saves_the_same_step_on_every_worker_and_run_resumes(rehearsal, tmp_path):
     root = tmp_path / "pod"
     train = "python -m cast_jax.train --config=nav:tiny --distributed --config.workdir=$RUNS/nav_tiny"
