@@ -144,7 +144,7 @@ def remove(path: PathLike) -> None:
         _local(path).unlink()
 
 
-def _walk_files(root: PathLike) -> Iterator[str]:
+def walk_files(root: PathLike) -> Iterator[str]:
     """Paths relative to `root` of every file under it."""
     if is_remote(root):
         for directory, _, files in _gfile().walk(str(root)):
@@ -159,7 +159,7 @@ def copy_tree(src: PathLike, dst: PathLike) -> int:
     """Copies every file under `src` to the same place under `dst` (either may be remote), in 16 MiB
     pieces; returns the number of files. Used where a tool can only write a local folder (an HF export)."""
     count = 0
-    for rel in _walk_files(src):
+    for rel in walk_files(src):
         target = join(dst, rel)
         makedirs(target.rpartition("/")[0] if is_remote(target) else os.path.dirname(target))
         with open_file(join(src, rel), "rb") as fin, open_file(target, "wb") as fout:

@@ -17,7 +17,7 @@ from cast_jax.train.config_loading import config_from_args, split_config_args
 
 
 def main(argv: list[str]) -> int:
-    from cast_jax.augment import estimate, pipeline
+    from cast_jax.augment import estimate, pipeline, remote
 
     dry_run = "--dry_run" in argv
     spec, overrides, rest = split_config_args([a for a in argv if a != "--dry_run"])
@@ -25,10 +25,12 @@ def main(argv: list[str]) -> int:
         raise cli.UsageError(f"unknown arguments {rest}; expected --config=augment[:VARIANT], --config.a.b=value "
                              "and --dry_run")
     config = config_from_args(spec or "augment", overrides)
-    if dry_run:
-        print(estimate.describe(estimate.estimate(config)))
-        return 0
-    summary = pipeline.run(config)
+    remote_out = config.out
+    with remote.staged(config) as config:  # a gs:// src / out: worked on in local staging folders
+        if dry_run:
+            print(estimate.describe(estimate.estimate(config)))
+            return 0
+        summary = pipeline.run(config)
     seconds, written = summary["seconds"], summary["rows_written"]
     for stage, counts in summary["stages"].items():
         print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in counts.items())
@@ -42,7 +44,7 @@ def main(argv: list[str]) -> int:
     if usage["cost_usd"] is not None:
         print(f"vlm usage (all stored answers): {usage['input_tokens']} input + {usage['output_tokens']} output "
               f"tokens, ${usage['cost_usd']:.4f}")
-    print(f"dataset: {config.out}/tfds/{config.name}; report: {config.out}/report.md")
+    print(f"dataset: {remote_out}/tfds/{config.name}; report: {remote_out}/report.md")
     return 0
 
 
