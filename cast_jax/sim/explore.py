@@ -5,8 +5,10 @@ or a corridor, or head for a far free spot), plans it with the privileged planne
 pursuit at the nominal speed, and repeats. What the robot does is thus strongly tied to what it sees (it
 drives toward objects, along walls, down corridors, around corners), as in real unlabeled robot data,
 and its speed is explained by what it sees: it slows only to turn, and it stops once, at the end, in
-front of the object its last leg approached. It never waits mid-way: a chunk that stands and then drives
-on teaches a policy to stand where it is, and standing shows it the same frame again, so it never leaves.
+front of the object its last leg approached. It never waits mid-way, and it turns on arcs, never on the
+spot (backing out on one where a forward arc would touch what it approached): an action chunk holds
+positions only, so a turn on the spot reads as standing still, and a policy taught to stand where it
+should turn stands there, sees the same frame again and never leaves.
 """
 
 from __future__ import annotations
@@ -31,11 +33,14 @@ class ExplorerConfig:
     speed: float = NOMINAL_SPEED  # m/s
     max_turn_rate: float = 1.6  # rad/s
     lookahead: float = 0.6  # metres along the path
+    min_speed: float = 0.3  # fraction of `speed` kept in the sharpest turn: 6 cm a frame, a 0.15 m radius
     along_probability: float = 0.25  # of a leg that follows a structure's guide line
 
     def __post_init__(self) -> None:
         if not 2 <= self.min_frames <= self.max_frames:
             raise ValueError("need 2 <= min_frames <= max_frames")
+        if not 0.0 < self.min_speed <= 1.0:
+            raise ValueError(f"min_speed is a fraction of speed in (0, 1], got {self.min_speed}")
 
 
 def _random_free_pose(planner: Planner, rng: np.random.Generator, clearance: float) -> np.ndarray:
@@ -83,11 +88,15 @@ def _drive(world: World, path: np.ndarray, pose: np.ndarray, arrival: float,
         ahead = progress + 1 + int(np.searchsorted(arc, config.lookahead))
         target = geometry.to_robot_frame(path[min(ahead, len(path) - 1)], pose)
         alpha = float(np.arctan2(target[1], target[0]))
-        # Pure pursuit; turn on the spot when the path lies well off to the side.
-        speed = config.speed * float(np.clip(1.2 - abs(alpha) / 0.9, 0.0, 1.0))
+        # Pure pursuit, slowing (to min_speed, not to a halt) as the path lies farther off to the side.
+        speed = config.speed * float(np.clip(1.2 - abs(alpha) / 0.9, config.min_speed, 1.0))
         turn = float(np.clip(2.0 * max(speed, 0.3) * np.sin(alpha) / config.lookahead,
                              -config.max_turn_rate, config.max_turn_rate))
         steps = integrate_unicycle(pose, speed, turn, dt, 5)
+        for fallback in (-config.min_speed * config.speed, 0.0):  # too close ahead: back out, else turn on the spot
+            if world.clearance(steps[:, :2]).min() >= ROBOT_RADIUS:
+                break
+            steps = integrate_unicycle(pose, fallback, turn, dt, 5)
         if world.clearance(steps[:, :2]).min() < ROBOT_RADIUS:
             break  # should not happen on a planned path; end the leg rather than collide
         pose = steps[-1]

@@ -45,3 +45,23 @@ def test_the_robot_stands_once_at_the_end_where_the_benchmark_counts_the_object_
             assert len(starts) == 1 and still[starts[0]:].all(), starts
             ends.append(min(float(o.distance(poses[-1:, :2])[0]) for o in world.objects))
     assert max(ends) <= REACH_DISTANCE, ends
+
+
+def test_turns_are_arcs_not_turns_on_the_spot():
+    """A chunk holds positions only, so a turn on the spot would read as standing: the robot turns on arcs,
+    backing out of one where a forward arc would touch what it approached."""
+    frames = on_the_spot = 0
+    for kind in ("office", "kitchen", "park"):
+        for seed in range(3):
+            poses = explore(generate_world(kind, seed), np.random.default_rng(seed),
+                            ExplorerConfig(min_frames=120, max_frames=120))
+            step = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
+            turn = np.abs(np.angle(np.exp(1j * np.diff(poses[:, 2]))))
+            frames += len(step)
+            on_the_spot += int(np.sum((step < 0.02) & (turn > 0.05)))
+    assert on_the_spot <= 0.01 * frames, (on_the_spot, frames)
+
+
+def test_min_speed_is_a_fraction():
+    with pytest.raises(ValueError, match="min_speed"):
+        ExplorerConfig(min_speed=0.0)
