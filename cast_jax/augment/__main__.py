@@ -26,11 +26,11 @@ def main(argv: list[str]) -> int:
                              "and --dry_run")
     config = config_from_args(spec or "augment", overrides)
     remote_out = config.out
-    with remote.staged(config) as config:  # a gs:// src / out: worked on in local staging folders
+    with remote.staged(config) as (config, origin):  # a gs:// src / out: worked on in local staging folders
         if dry_run:
             print(estimate.describe(estimate.estimate(config)))
             return 0
-        summary = pipeline.run(config)
+        summary = pipeline.run(config, origin)
     seconds, written = summary["seconds"], summary["rows_written"]
     for stage, counts in summary["stages"].items():
         print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in counts.items())

@@ -66,8 +66,15 @@ def check_config(c: ml_collections.ConfigDict) -> None:
     backends.check(c)
 
 
-def manifest(config: ml_collections.ConfigDict, src: Path, found: list[tuple[str, Path]]) -> dict[str, Any]:
+def manifest(config: ml_collections.ConfigDict, src: Path, found: list[tuple[str, Path]],
+             origin: dict[str, str] | None = None) -> dict[str, Any]:
+    """What identifies a run's output folder. `origin`: the remote src / out URLs a staged run stands for
+    (cast_jax.augment.remote), recorded instead of the local staging folders, so another machine resumes."""
     fields = config.to_dict()
+    for key, url in (origin or {}).items():
+        if key in fields:
+            fields[key] = url
+    src = (origin or {}).get("src", src)
     for dotted in RESUMABLE_FIELDS:
         *parents, leaf = dotted.split(".")
         node = fields
@@ -124,14 +131,14 @@ def _timed(seconds: dict[str, float], name: str) -> Iterator[None]:
     seconds[name] = time.perf_counter() - start
 
 
-def run(config: ml_collections.ConfigDict) -> dict[str, Any]:
+def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None) -> dict[str, Any]:
     """Runs (or resumes) every stage; returns the report plus this run's "vlm" counters, "rows_written" and
     "seconds" (wall time of each stage, then "write" and "report"; not in report.json, which a rerun must
-    leave byte for byte)."""
+    leave byte for byte). `origin`: see `manifest`."""
     check_config(config)
     src, out = Path(config.src).resolve(), Path(config.out).resolve()
     found = ingest.discover(src)
-    expected = manifest(config, src, found)
+    expected = manifest(config, src, found, origin)
     check_output(out, expected)
     action_source = actions.make_source(config)  # RunNotFoundError: a missing atomic run, or not an atomic run
     out.mkdir(parents=True, exist_ok=True)

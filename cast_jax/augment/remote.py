@@ -56,11 +56,13 @@ def _size(path: str) -> int:
 
 
 @contextlib.contextmanager
-def staged(config: ml_collections.ConfigDict) -> Iterator[ml_collections.ConfigDict]:
-    """`config` with a remote src / out replaced by their local staging folders; pushes out back on exit."""
+def staged(config: ml_collections.ConfigDict) -> Iterator[tuple[ml_collections.ConfigDict, dict[str, str]]]:
+    """(`config` with a remote src / out replaced by their local staging folders, {"src"/"out": remote URL} of
+    those replaced: the `origin` for pipeline.run's manifest); pushes out back on exit."""
     src, out = str(config.src), str(config.out)
-    if not (fs.is_remote(src) or fs.is_remote(out)):
-        yield config
+    origin = {k: v for k, v in (("src", src), ("out", out)) if fs.is_remote(v)}
+    if not origin:
+        yield config, origin
         return
     local = ml_collections.ConfigDict(config.to_dict())
     if fs.is_remote(src):
@@ -74,7 +76,7 @@ def staged(config: ml_collections.ConfigDict) -> Iterator[ml_collections.ConfigD
               flush=True)
     local.lock()
     try:
-        yield local
+        yield local, origin
     finally:
         if fs.is_remote(out):
             print(f"copying {local.out} to {out}: {fs.copy_tree(local.out, out)} files", flush=True)

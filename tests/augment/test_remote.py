@@ -27,9 +27,14 @@ def test_remote_src_and_out_match_a_local_run(src, atomic_run, augmented, tmp_pa
     assert f"dataset: {bucket}/out/tfds/" in capsys.readouterr().out
     reference = digest(augmented)
     remote = _remote_digest(f"{bucket}/out", tmp_path)
-    # The manifest and the report name the (staged) source folder; everything else is the same bytes.
-    same = [k for k in reference if k.startswith(("tfds/", "rows/"))]
+    # Every stage's rows are the same bytes; the dataset has the same files, whose episodes differ only in the
+    # source file paths they record (the staged folder's, not the local run's).
+    assert sorted(remote) == sorted(reference)
+    same = [k for k in reference if k.startswith("rows/")]
     assert same and {k: remote[k] for k in same} == {k: reference[k] for k in same}
+    staged = str(tmp_path / "staging" / "src")
+    records = [k for k in remote if k.startswith("tfds/") and ".tfrecord" in k]
+    assert records and all(staged.encode() in fs.read_bytes(f"{bucket}/out/{k}") for k in records)
     # A rerun in a fresh staging folder (another machine) resumes from the bucket: no row is made again.
     monkeypatch.setenv("CAST_JAX_STAGING_DIR", str(tmp_path / "elsewhere"))
     assert cli.run(main, augment_args(f"{bucket}/data", f"{bucket}/out", atomic_run)) == 0
