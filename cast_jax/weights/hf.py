@@ -162,23 +162,6 @@ def _shard_files(path: str) -> list[str]:
     raise CheckpointError(f"{path}: no {SINGLE} or {INDEX}")
 
 
-def _shard_files(path: str) -> list[str]:
-    index, single = fs.join(path, INDEX), fs.join(path, SINGLE)
-    if fs.isfile(index):
-        try:
-            weight_map = json.loads(fs.read_text(index))["weight_map"]
-        except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise CheckpointError(f"{index}: not a safetensors index (no weight_map): {e}") from e
-        files = sorted({fs.join(path, f) for f in weight_map.values()})
-        missing = [f for f in files if not fs.isfile(f)]
-        if missing:
-            raise CheckpointError(f"{index} names shard(s) that do not exist: {missing}")
-        return files
-    if fs.isfile(single):
-        return [single]
-    raise CheckpointError(f"{path}: no {SINGLE} or {INDEX}")
-
-
 _SAFETENSORS_DTYPES = {"F32": np.dtype(np.float32), "F16": np.dtype(np.float16), "F64": np.dtype(np.float64),
                        "BF16": np.dtype(ml_dtypes.bfloat16)}
 
