@@ -24,7 +24,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     # What a robot's computer runs: the serving wire format and the light client (numpy, websockets, msgpack).
     ("wire", ["cast_jax.serving", "cast_jax.serving.protocol", "cast_jax.client"]),
     ("libraries", ["cast_jax.tokenizers", "cast_jax.models", "cast_jax.weights", "cast_jax.data",
-                   "cast_jax.augment.decompose"]),
+                   "cast_jax.augment.decompose", "cast_jax.interop"]),
     ("sim", ["cast_jax.sim"]),
     ("policies", ["cast_jax.policies"]),
     # The policy server (over the policies' own act) and the robot-side loop (client + the sim's PD controller).
@@ -34,7 +34,8 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("train", ["cast_jax.train"]),
     # The CAST pipeline: atomic-policy sampling, oracle/VLM labels from sim, configs loaded like the trainer's.
     ("augmentation", ["cast_jax.augment"]),
-    ("entry points", ["cast_jax.demo", "cast_jax.evaluate", "cast_jax.export_hf", "cast_jax.convert"]),
+    ("entry points", ["cast_jax.demo", "cast_jax.evaluate", "cast_jax.export_hf", "cast_jax.convert",
+                      "cast_jax.export_dataset"]),
     ("experiments", ["cast_jax.experiments"]),  # whole runs of the system (explore -> ... -> evaluate) and their report
 ]
 

@@ -1,0 +1,60 @@
+"""Exports a cast_jax dataset for other robot-learning tools.
+
+    python -m cast_jax.export_dataset --src=TFDS_DIR --format=rlds --out=DIR [--name=NAME] [--fps=4]
+
+--src is a built cast_jax dataset (the folder holding dataset_info.json: a GNM build, the synthetic world's data,
+an augmentation output with its hindsight, counterfactual and atomic branches). --format=rlds writes the Open
+X-Embodiment RLDS conventions (Octo, OpenVLA; cast_jax/interop/rlds_export.py) as DIR/NAME/VERSION. It reads and
+writes one episode at a time and fills a folder beside DIR that becomes DIR only when complete; an existing
+non-empty DIR is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cast_jax import cli
+
+FORMATS = ("rlds",)
+
+
+def export(src: str, out: str, fmt: str, name: str | None = None, fps: float = 4.0, progress: bool = True) -> Path:
+    """Writes the dataset in `src` as `fmt` into the new folder `out`; returns the written dataset's directory."""
+    if fmt not in FORMATS:
+        raise cli.UsageError(f"--format={fmt}: unknown format; expected one of {', '.join(FORMATS)}")
+    if not fps > 0:
+        raise cli.UsageError(f"--fps={fps}: must be > 0")
+    from tqdm import tqdm
+
+    from cast_jax.interop import episodes, output
+
+    output.check_fresh(out)
+    builder = episodes.open_source(src)
+    info = builder.info
+    name = name or (f"{info.name}_{info.config_name}" if info.config_name else info.name)
+    splits = [(split, episodes.read_split(builder, split)) for split in info.splits]
+    bar = tqdm(total=episodes.num_episodes(builder), desc=f"{fmt} {name}", unit="episode", disable=not progress)
+    with bar, output.staged_output(out) as tmp:
+        from cast_jax.interop.rlds_export import write_rlds
+
+        written = write_rlds(tmp, name, str(info.version), splits, on_episode=bar.update,
+                             description=f"{name} (cast_jax dataset {src}) in the Open X-Embodiment RLDS conventions")
+    return Path(out) / written.relative_to(tmp)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m cast_jax.export_dataset", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--src", required=True, help="the cast_jax dataset's directory (holding dataset_info.json)")
+    parser.add_argument("--format", required=True, help=f"one of {', '.join(FORMATS)}")
+    parser.add_argument("--out", required=True, help="a new (or empty) output folder")
+    parser.add_argument("--name", default=None, help="RLDS dataset name (default: the source's NAME[_CONFIG])")
+    parser.add_argument("--fps", type=float, default=4.0, help="LeRobot frame rate (default 4, CAST's control rate)")
+    args = parser.parse_args(argv)
+    print(f"wrote {export(args.src, args.out, args.format, args.name, args.fps)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli.run(main))

@@ -1,0 +1,128 @@
+"""python -m cast_jax.export_dataset --format=rlds: Open X-Embodiment RLDS that a reader of those conventions alone
+(plain tfds / tf.data, as Octo's loader reads) understands, with what cast_jax's own pipeline trains on."""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import pytest
+import tensorflow_datasets as tfds
+from data_helpers import cast_source, hand_targets, pipeline_config
+
+from cast_jax import cli
+from cast_jax.data import testing
+from cast_jax.data.pipeline import DataPipeline
+from cast_jax.export_dataset import export, main
+from cast_jax.interop.episodes import NotACastDatasetError
+
+OXE_STEP_KEYS = {"observation", "action", "language_instruction", "reward", "discount", "is_first", "is_last",
+                 "is_terminal"}
+
+
+def read_oxe(data_dir: str, name: str) -> dict[str, dict]:
+    """What a reader of the Open X-Embodiment conventions sees, by episode id: only tfds and tf.data."""
+    builder = tfds.builder(name, data_dir=data_dir)  # how Octo's make_dataset_from_rlds opens a dataset
+    episodes = {}
+    for split in builder.info.splits:
+        for ep in tfds.as_numpy(builder.as_dataset(split=split)):
+            steps = list(ep["steps"])
+            assert set(steps[0]) == OXE_STEP_KEYS
+            episodes[ep["episode_metadata"]["episode_id"].decode()] = {
+                "image": np.stack([s["observation"]["image"] for s in steps]),
+                "state": np.stack([s["observation"]["state"] for s in steps]),
+                "action": np.stack([s["action"] for s in steps]),
+                "instruction": [s["language_instruction"].decode() for s in steps],
+                "flags": np.array([[s["is_first"], s["is_last"], s["is_terminal"]] for s in steps]),
+                "reward": np.array([s["reward"] for s in steps]), "discount": np.array([s["discount"] for s in steps]),
+                "metadata": ep["episode_metadata"],
+            }
+    return episodes
+
+
+@pytest.fixture(scope="module")
+def exported(branch_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rlds") / "oxe"
+    directory = export(str(branch_data.data_dir / "cast_sim" / "1.0.0"), str(out), "rlds", progress=False)
+    assert directory == out / "cast_sim" / "1.0.0"
+    return out, read_oxe(str(out), "cast_sim")
+
+
+def test_round_trip_keeps_every_branch_and_only_observed_frames(branch_data, exported):
+    _, episodes = exported
+    originals = {e.episode_id: e for e in [*branch_data.sources.values(), *branch_data.counterfactuals,
+                                            *branch_data.atomics]}
+    assert set(episodes) == set(originals)
+    for eid, ep in originals.items():
+        got, n = episodes[eid], int(ep.observed.sum())
+        assert len(got["action"]) == n  # observed frames only
+        for t in range(n):
+            np.testing.assert_array_equal(got["image"][t], tf_decode(ep.images[t]))
+        want, mask = zip(*(hand_targets(ep.positions, ep.yaws, t, 1, ep.waypoint_spacing) for t in range(n)),
+                         strict=True)
+        np.testing.assert_allclose(got["action"], np.concatenate(want), atol=1e-5)
+        assert (got["action"][~np.concatenate(mask)] == 0).all()
+        np.testing.assert_allclose(got["state"], np.c_[ep.positions[:n], ep.yaws[:n]], atol=1e-5)
+        labels = [x for x in ep.instructions if x]
+        assert got["instruction"] == [labels[t % len(labels)] for t in range(n)]
+        np.testing.assert_array_equal(got["flags"], np.c_[np.arange(n) == 0, np.arange(n) == n - 1, np.zeros(n)])
+        assert (got["reward"] == 0).all() and (got["discount"] == 1).all()
+        meta = got["metadata"]
+        assert meta["branch"].decode() == ep.branch.label and int(meta["branch_index"]) == ep.branch_index
+        assert [x.decode() for x in meta["instructions"]] == list(ep.instructions)
+        assert meta["atomic_command"].decode() == ep.atomic_command
+        assert meta["source_episode_id"].decode() == ep.source_episode_id
+        np.testing.assert_allclose(meta["future_position"], ep.positions[n:], atol=1e-5)
+        np.testing.assert_allclose(meta["future_yaw"], ep.yaws[n:], atol=1e-5)
+    assert {m["metadata"]["branch"].decode() for m in episodes.values()} == {"hindsight", "counterfactual", "atomic"}
+
+
+def tf_decode(encoded: bytes) -> np.ndarray:
+    import tensorflow as tf
+
+    return tf.io.decode_image(encoded, channels=3).numpy()
+
+
+def test_a_conventions_reader_sees_the_pipelines_frames_actions_and_instructions(branch_data, exported, tmp_path):
+    _, episodes = exported
+    pipeline = DataPipeline(pipeline_config([cast_source(branch_data.data_dir)], tmp_path, batch_size=16),
+                            train=False, metadata=True)
+    labels = collections.defaultdict(set)
+    frames = 0
+    for batch in pipeline:
+        for i, eid in enumerate(batch["episode_id"]):
+            got, t = episodes[eid.decode()], int(batch["frame_index"][i])
+            np.testing.assert_array_equal(got["image"][t], batch["image"][i])
+            np.testing.assert_allclose(got["action"][t], batch["actions"][i, 0], atol=1e-6)
+            labels[eid.decode()].add(batch["instruction"][i].decode())
+            frames += 1
+    assert frames > 100
+    for eid, seen in labels.items():
+        assert seen <= set(episodes[eid]["instruction"])
+
+
+def test_bad_input_is_refused_and_overwrites_nothing(branch_data, tmp_path, capsys):
+    src = str(branch_data.data_dir / "cast_sim" / "1.0.0")
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "keep.txt").write_text("mine")
+    cases = {
+        "--format=parquet": ["--format=parquet: unknown format; expected one of rlds"],
+        f"--out={taken}": [f"--out={taken} exists and is not empty"],
+    }
+    for arg, named in cases.items():
+        argv = [f"--src={src}", "--format=rlds", f"--out={tmp_path / 'new'}", arg]
+        assert cli.run(main, argv) == cli.INPUT_ERROR_EXIT
+        err = capsys.readouterr().err
+        assert all(text in err for text in named), err
+    assert (taken / "keep.txt").read_text() == "mine" and sorted(p.name for p in taken.iterdir()) == ["keep.txt"]
+    with pytest.raises(FileNotFoundError, match=r"no dataset_info.json there.*datasets below it: cast_sim"):
+        export(str(branch_data.data_dir), str(tmp_path / "new"), "rlds")
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_dataset_of_another_layout_is_named(tmp_path):
+    bridge = testing.write_bridge_dataset(tmp_path / "bridge", [testing.bridge_episode(0, np.zeros((3, 7)), "pick")])
+    with pytest.raises(NotACastDatasetError, match=r"not a cast_jax dataset .* it lacks .*steps/is_observed"):
+        export(str(bridge), str(tmp_path / "out"), "rlds")
+    assert not (tmp_path / "out").exists()
