@@ -1,11 +1,12 @@
 """Exports a cast_jax dataset for other robot-learning tools.
 
-    python -m cast_jax.export_dataset --src=TFDS_DIR --format=rlds --out=DIR [--name=NAME] [--fps=4]
+    python -m cast_jax.export_dataset --src=TFDS_DIR --format=rlds|lerobot --out=DIR [--name=NAME] [--fps=4]
 
 --src is a built cast_jax dataset (the folder holding dataset_info.json: a GNM build, the synthetic world's data,
 an augmentation output with its hindsight, counterfactual and atomic branches). --format=rlds writes the Open
-X-Embodiment RLDS conventions (Octo, OpenVLA; cast_jax/interop/rlds_export.py) as DIR/NAME/VERSION. It reads and
-writes one episode at a time and fills a folder beside DIR that becomes DIR only when complete; an existing
+X-Embodiment RLDS conventions (Octo, OpenVLA; cast_jax/interop/rlds_export.py) as DIR/NAME/VERSION;
+--format=lerobot a LeRobot v3.0 dataset (LeRobot, openpi; cast_jax/interop/lerobot_export.py) in DIR. Both read
+and write one episode at a time and fill a folder beside DIR that becomes DIR only when complete; an existing
 non-empty DIR is refused.
 """
 
@@ -17,10 +18,10 @@ from pathlib import Path
 
 from cast_jax import cli
 
-FORMATS = ("rlds",)
+FORMATS = ("rlds", "lerobot")
 
 
-def export(src: str, out: str, fmt: str, name: str | None = None, fps: float = 4.0, progress: bool = True) -> Path:
+def export(src: str, out: str, fmt: str, name: str | None = None, fps: int = 4, progress: bool = True) -> Path:
     """Writes the dataset in `src` as `fmt` into the new folder `out`; returns the written dataset's directory."""
     if fmt not in FORMATS:
         raise cli.UsageError(f"--format={fmt}: unknown format; expected one of {', '.join(FORMATS)}")
@@ -37,10 +38,16 @@ def export(src: str, out: str, fmt: str, name: str | None = None, fps: float = 4
     splits = [(split, episodes.read_split(builder, split)) for split in info.splits]
     bar = tqdm(total=episodes.num_episodes(builder), desc=f"{fmt} {name}", unit="episode", disable=not progress)
     with bar, output.staged_output(out) as tmp:
-        from cast_jax.interop.rlds_export import write_rlds
+        if fmt == "rlds":
+            from cast_jax.interop.rlds_export import write_rlds
 
-        written = write_rlds(tmp, name, str(info.version), splits, on_episode=bar.update,
-                             description=f"{name} (cast_jax dataset {src}) in the Open X-Embodiment RLDS conventions")
+            written = write_rlds(tmp, name, str(info.version), splits, on_episode=bar.update,
+                                 description=f"{name} (cast_jax dataset {src}) in the Open X-Embodiment RLDS "
+                                             "conventions")
+        else:
+            from cast_jax.interop.lerobot_export import write_lerobot
+
+            written = write_lerobot(tmp, splits, fps=fps, on_episode=bar.update)
     return Path(out) / written.relative_to(tmp)
 
 
@@ -50,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--format", required=True, help=f"one of {', '.join(FORMATS)}")
     parser.add_argument("--out", required=True, help="a new (or empty) output folder")
     parser.add_argument("--name", default=None, help="RLDS dataset name (default: the source's NAME[_CONFIG])")
-    parser.add_argument("--fps", type=float, default=4.0, help="LeRobot frame rate (default 4, CAST's control rate)")
+    parser.add_argument("--fps", type=int, default=4, help="LeRobot frame rate (default 4, CAST's control rate)")
     args = parser.parse_args(argv)
     print(f"wrote {export(args.src, args.out, args.format, args.name, args.fps)}")
     return 0

@@ -107,7 +107,7 @@ def test_bad_input_is_refused_and_overwrites_nothing(branch_data, tmp_path, caps
     taken.mkdir()
     (taken / "keep.txt").write_text("mine")
     cases = {
-        "--format=parquet": ["--format=parquet: unknown format; expected one of rlds"],
+        "--format=parquet": ["--format=parquet: unknown format; expected one of rlds, lerobot"],
         f"--out={taken}": [f"--out={taken} exists and is not empty"],
     }
     for arg, named in cases.items():

@@ -1,0 +1,205 @@
+"""A cast_jax dataset written as a LeRobot dataset, format v3.0 (what lerobot 0.4 reads; openpi trains from it).
+
+Layout of OUT (paths and columns as lerobot's `LeRobotDataset(repo_id, root=OUT)` reads them)::
+
+    meta/info.json                 codebase_version "v3.0", fps, totals, splits (episode ranges per source split),
+                                   data_path, video_path null (frames are images in the tables), features
+    meta/stats.json                min / max / mean / std / count of action, observation.state and
+                                   observation.image (per channel, pixels in [0, 1], shape [3, 1, 1])
+    meta/tasks.parquet             one row per distinct instruction: index = the instruction, column task_index
+    meta/episodes/chunk-000/file-000.parquet
+                                   one row per episode: episode_index, tasks, length, data/chunk_index,
+                                   data/file_index, dataset_from_index, dataset_to_index, meta/episodes/*, and the
+                                   CAST fields as cast/<field> (branch, instructions, branch_index, ...; the later
+                                   poses as cast/future_position [F*2] and cast/future_yaw [F])
+    data/chunk-CCC/file-FFF.parquet
+                                   one row per observed frame (N per episode, `cast_jax.interop.episodes`):
+                                   observation.image {bytes, path} (the encoded frame as stored),
+                                   observation.state [3] f32 (x, y, yaw), action [2] f32 (robot-frame delta to
+                                   the next pose, waypoint-spacing units), timestamp (frame_index / fps),
+                                   frame_index, episode_index, index (global), task_index
+
+Episodes are appended to the current data file (one row group each) until it passes DATA_FILE_MB, then a new
+file starts; CHUNK_SIZE files per chunk folder. Memory holds one episode, one small metadata row per episode
+(written at the end) and the statistics' running sums.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cast_jax.interop.episodes import ExportEpisode
+from cast_jax.interop.rlds_export import image_shape
+
+CODEBASE_VERSION = "v3.0"
+CHUNK_SIZE = 1000  # files per chunk folder, lerobot's default
+DATA_FILE_MB = 100  # lerobot's default size of a data file
+VIDEO_FILE_MB = 200  # lerobot's default (no videos here: info.json states it all the same)
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+IMAGE = "observation.image"
+STATE = "observation.state"
+ACTION = "action"
+
+
+def lerobot_features(shape: tuple[int, int, int]) -> dict[str, dict[str, Any]]:
+    """info.json's `features` for frames of `shape` [H, W, 3]; the data tables' columns are in this order."""
+    scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}
+    return {
+        IMAGE: {"dtype": "image", "shape": list(shape), "names": ["height", "width", "channel"]},
+        STATE: {"dtype": "float32", "shape": [3], "names": ["x", "y", "yaw"]},
+        ACTION: {"dtype": "float32", "shape": [2], "names": ["forward", "left"]},
+        "timestamp": scalar("float32"),
+        "frame_index": scalar("int64"),
+        "episode_index": scalar("int64"),
+        "index": scalar("int64"),
+        "task_index": scalar("int64"),
+    }
+
+
+def _data_schema() -> Any:
+    import pyarrow as pa
+
+    vector = lambda n: pa.list_(pa.float32(), n)  # what lerobot's Sequence(length=n) feature casts to
+    return pa.schema([
+        (IMAGE, pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
+        (STATE, vector(3)), (ACTION, vector(2)), ("timestamp", pa.float32()), ("frame_index", pa.int64()),
+        ("episode_index", pa.int64()), ("index", pa.int64()), ("task_index", pa.int64()),
+    ])
+
+
+def episode_table(episode: ExportEpisode, episode_index: int, first_index: int, task_index: dict[str, int],
+                  fps: int) -> Any:
+    """One episode's N frames as a pyarrow table of `_data_schema()`; `task_index` gains any new instruction."""
+    import pyarrow as pa
+
+    n = len(episode)
+    for task in episode.instructions:
+        task_index.setdefault(task, len(task_index))
+    frames = np.arange(n)
+    columns = [
+        [{"bytes": image, "path": None} for image in episode.images],
+        list(episode.states), list(episode.actions), (frames / fps).astype(np.float32), frames,
+        np.full(n, episode_index), first_index + frames, [task_index[t] for t in episode.instructions],
+    ]
+    return pa.Table.from_arrays([pa.array(c, type=f.type) for c, f in zip(columns, _data_schema(), strict=True)],
+                                schema=_data_schema())
+
+
+@dataclasses.dataclass
+class RunningStats:
+    """min / max / mean / std / count over rows of [n, D] arrays, accumulated one batch at a time."""
+
+    dim: int
+    count: int = 0
+
+    def __post_init__(self):
+        self.sum = np.zeros(self.dim)
+        self.sum_sq = np.zeros(self.dim)
+        self.min = np.full(self.dim, np.inf)
+        self.max = np.full(self.dim, -np.inf)
+
+    def add(self, rows: np.ndarray) -> None:
+        rows = np.asarray(rows, np.float64).reshape(-1, self.dim)
+        self.count += len(rows)
+        self.sum += rows.sum(0)
+        self.sum_sq += (rows**2).sum(0)
+        self.min = np.minimum(self.min, rows.min(0, initial=np.inf))
+        self.max = np.maximum(self.max, rows.max(0, initial=-np.inf))
+
+    def as_json(self, shape: tuple[int, ...]) -> dict[str, list]:
+        """Each statistic reshaped to `shape` (lerobot: [D] for vectors, [3, 1, 1] for images)."""
+        mean = self.sum / max(self.count, 1)
+        std = np.sqrt(np.maximum(self.sum_sq / max(self.count, 1) - mean**2, 0.0))
+        stats = {"min": self.min, "max": self.max, "mean": mean, "std": std}
+        return {**{k: v.reshape(shape).tolist() for k, v in stats.items()}, "count": [self.count]}
+
+
+def pixels(encoded: bytes) -> np.ndarray:
+    """Encoded frame -> [H*W, 3] float in [0, 1] (for the image statistics)."""
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(encoded)).convert("RGB"), np.float64).reshape(-1, 3) / 255.0
+
+
+def _episode_row(episode: ExportEpisode, episode_index: int, first_index: int, file: tuple[int, int]) -> dict:
+    meta = episode.metadata
+    cast = {f"cast/{k}": v for k, v in meta.items()}
+    return {
+        "episode_index": episode_index, "tasks": sorted(set(episode.instructions)), "length": len(episode),
+        "data/chunk_index": file[0], "data/file_index": file[1],
+        "dataset_from_index": first_index, "dataset_to_index": first_index + len(episode),
+        "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+        **cast, "cast/future_position": episode.future_positions.reshape(-1).tolist(),
+        "cast/future_yaw": episode.future_yaws.tolist(),
+    }
+
+
+def write_lerobot(out: Path, splits: Iterable[tuple[str, Iterable[ExportEpisode]]], *, fps: int,
+                  on_episode: Callable[[], object] | None = None) -> Path:
+    """Writes the LeRobot v3.0 dataset of the module docstring into `out` (an empty folder); returns `out`.
+
+    ValueError naming the episode when its frames differ in shape from the first one's (one image feature).
+    """
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    task_index: dict[str, int] = {}
+    rows: list[dict[str, Any]] = []
+    split_ranges: dict[str, str] = {}
+    stats = {STATE: RunningStats(3), ACTION: RunningStats(2), IMAGE: RunningStats(3)}
+    shape = writer = path = None
+    file = (0, 0)
+    total = 0
+    for split, episodes in splits:
+        first_episode = len(rows)
+        for episode in episodes:
+            where = f"episode {episode.metadata['episode_id']!r} (split {split})"
+            shape = shape or image_shape(episode.images[0])
+            if {image_shape(image) for image in episode.images} != {shape}:
+                raise ValueError(f"{where}: its frames are not all {shape} (LeRobot's image feature has one shape)")
+            if writer is not None and path.stat().st_size > DATA_FILE_MB * 2**20:
+                writer.close()
+                writer = None
+                file = (file[0] + (file[1] + 1) // CHUNK_SIZE, (file[1] + 1) % CHUNK_SIZE)
+            if writer is None:
+                path = out / DATA_PATH.format(chunk_index=file[0], file_index=file[1])
+                path.parent.mkdir(parents=True, exist_ok=True)
+                writer = pq.ParquetWriter(path, _data_schema())
+            writer.write_table(episode_table(episode, len(rows), total, task_index, fps))
+            rows.append(_episode_row(episode, len(rows), total, file))
+            total += len(episode)
+            stats[STATE].add(episode.states)
+            stats[ACTION].add(episode.actions)
+            for image in episode.images:
+                stats[IMAGE].add(pixels(image))
+            if on_episode is not None:
+                on_episode()
+        split_ranges[split] = f"{first_episode}:{len(rows)}"
+    if writer is None:
+        raise ValueError(f"{out}: the source has no episodes to export")
+    writer.close()
+    episodes_path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    episodes_path.parent.mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows), episodes_path)
+    tasks = pd.DataFrame({"task_index": list(task_index.values())}, index=list(task_index))
+    tasks.to_parquet(out / "meta" / "tasks.parquet")
+    json_stats = {STATE: stats[STATE].as_json((3,)), ACTION: stats[ACTION].as_json((2,)),
+                  IMAGE: stats[IMAGE].as_json((3, 1, 1))}
+    (out / "meta" / "stats.json").write_text(json.dumps(json_stats, indent=2) + "\n")
+    info = {
+        "codebase_version": CODEBASE_VERSION, "robot_type": None, "total_episodes": len(rows), "total_frames": total,
+        "total_tasks": len(task_index), "chunks_size": CHUNK_SIZE, "data_files_size_in_mb": DATA_FILE_MB,
+        "video_files_size_in_mb": VIDEO_FILE_MB, "fps": fps, "splits": split_ranges, "data_path": DATA_PATH,
+        "video_path": None, "features": lerobot_features(shape),
+    }
+    (out / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
+    return out
