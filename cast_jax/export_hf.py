@@ -2,9 +2,11 @@
 
     python -m cast_jax.export_hf --workdir=W [--step=N] --out=DIR [--dtype=bfloat16] [--push_to_hub=USER/REPO]
 
-DIR gets config.json, model*.safetensors, the tokenizer files (with <image> and the action tokens),
-action_tokenizer.json (the bin layout), dataset_statistics.json (how to un-normalize each dataset's actions)
-and cast_jax_run.json (the run's config and step). Loading needs only transformers; generation must pass
+DIR gets config.json, model*.safetensors, the tokenizer files (with <image> and the action tokens), the processor
+files (preprocessor_config.json, processor_config.json: `AutoProcessor.from_pretrained(DIR)` builds a
+PaliGemmaProcessor that preprocesses images as training did), action_tokenizer.json (the bin layout),
+dataset_statistics.json (how to un-normalize each dataset's actions) and cast_jax_run.json (the run's config and
+step). Loading needs only transformers; generation must pass
 token_type_ids (0 for the image and prompt) so that the prefix is bidirectional, as in training.
 """
 

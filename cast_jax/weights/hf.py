@@ -27,6 +27,7 @@ from cast_jax.tokenizers.action import BinActionTokenizer
 from cast_jax.tokenizers.vocab import VocabLayout
 from cast_jax.weights import mapping
 from cast_jax.weights.errors import CheckpointError
+from cast_jax.weights.hf_processor import write_processor
 from cast_jax.weights.hf_tokenizer import write_tokenizer
 from cast_jax.weights.tree import LazyTensor, Shape
 
@@ -347,4 +348,5 @@ def write_hf_dir(
         (dst / ACTION_TOKENIZER).unlink(missing_ok=True)
     if tokenizer is not None:
         write_tokenizer(tokenizer, layout, dst)
+        write_processor(config, dst)  # a processor needs the tokenizer files
     return dst
