@@ -25,7 +25,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("wire", ["cast_jax.serving", "cast_jax.serving.protocol", "cast_jax.client"]),
     ("libraries", ["cast_jax.tokenizers", "cast_jax.models", "cast_jax.weights", "cast_jax.data",
                    "cast_jax.augment.decompose", "cast_jax.interop"]),
-    ("sim", ["cast_jax.sim"]),
+    ("sim", ["cast_jax.sim", "cast_jax.tabletop"]),
     ("policies", ["cast_jax.policies"]),
     # The policy server (over the policies' own act) and the robot-side loop (client + the sim's PD controller).
     ("serving", ["cast_jax.serving.batcher", "cast_jax.serving.runner", "cast_jax.serving.server", "cast_jax.serve",

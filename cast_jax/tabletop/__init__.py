@@ -1,0 +1,16 @@
+"""A tabletop pick-and-place world: the manipulation counterpart of `cast_jax.sim`.
+
+Library entry points:
+  * `generate_scene(seed, ...)`, `Renderer(scene, image_size)`, `gripper.step(scene, state, action)`:
+    scenes, frames and the arm under 7-D Bridge delta actions (conventions in `constants`).
+  * `goals.parse(scene, instruction)` / `goals.describe(scene, goal)` and `planner.plan(scene, state, goal)`:
+    the privileged oracle for any pick or put instruction, counterfactual ones included.
+  * `run_evaluation(policy, tasks=None, trials=10, seed=0)`: the 12 closed-loop tasks.
+"""
+
+from cast_jax.tabletop.evaluation import run_evaluation
+from cast_jax.tabletop.render import Renderer
+from cast_jax.tabletop.scene import Scene, generate_scene
+from cast_jax.tabletop.tasks import TASKS, build_trial
+
+__all__ = ["TASKS", "Renderer", "Scene", "build_trial", "generate_scene", "run_evaluation"]
