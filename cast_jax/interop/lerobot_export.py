@@ -5,7 +5,8 @@ Layout of OUT (paths and columns as lerobot's `LeRobotDataset(repo_id, root=OUT)
     meta/info.json                 codebase_version "v3.0", fps, totals, splits (episode ranges per source split),
                                    data_path, video_path null (frames are images in the tables), features
     meta/stats.json                min / max / mean / std / count of action, observation.state and
-                                   observation.image (per channel, pixels in [0, 1], shape [3, 1, 1])
+                                   observation.image (per channel, pixels in [0, 1], shape [3, 1, 1], from
+                                   sampled frames and pixels: `stats_pixels`)
     meta/tasks.parquet             one row per distinct instruction: index = the instruction, column task_index
     meta/episodes/chunk-000/file-000.parquet
                                    one row per episode: episode_index, tasks, length, data/chunk_index,
@@ -44,6 +45,8 @@ DATA_FILE_MB = 100  # lerobot's default size of a data file
 VIDEO_FILE_MB = 200  # lerobot's default (no videos here: info.json states it all the same)
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+STATS_FRAMES = 8  # frames per episode in the image statistics
+STATS_STRIDE = 4  # every 4th pixel in each direction
 IMAGE = "observation.image"
 STATE = "observation.state"
 ACTION = "action"
@@ -122,11 +125,16 @@ class RunningStats:
         return {**{k: v.reshape(shape).tolist() for k, v in stats.items()}, "count": [self.count]}
 
 
-def pixels(encoded: bytes) -> np.ndarray:
-    """Encoded frame -> [H*W, 3] float in [0, 1] (for the image statistics)."""
+def stats_pixels(images: list[bytes]) -> np.ndarray:
+    """An episode's frames -> [P, 3] pixels in [0, 1] for the image statistics: up to STATS_FRAMES frames evenly
+    spaced, every STATS_STRIDE-th pixel of each (decoding every full frame would dominate the export; lerobot
+    itself estimates image statistics from sampled, downscaled frames)."""
     from PIL import Image
 
-    return np.asarray(Image.open(io.BytesIO(encoded)).convert("RGB"), np.float64).reshape(-1, 3) / 255.0
+    picked = np.unique(np.linspace(0, len(images) - 1, min(len(images), STATS_FRAMES)).round().astype(int))
+    frames = [np.asarray(Image.open(io.BytesIO(images[i])).convert("RGB"))[::STATS_STRIDE, ::STATS_STRIDE]
+              for i in picked]
+    return np.concatenate([f.reshape(-1, 3) for f in frames]).astype(np.float64) / 255.0
 
 
 def _episode_row(episode: ExportEpisode, episode_index: int, first_index: int, file: tuple[int, int]) -> dict:
@@ -179,8 +187,7 @@ def write_lerobot(out: Path, splits: Iterable[tuple[str, Iterable[ExportEpisode]
             total += len(episode)
             stats[STATE].add(episode.states)
             stats[ACTION].add(episode.actions)
-            for image in episode.images:
-                stats[IMAGE].add(pixels(image))
+            stats[IMAGE].add(stats_pixels(episode.images))
             if on_episode is not None:
                 on_episode()
         split_ranges[split] = f"{first_episode}:{len(rows)}"
