@@ -53,6 +53,20 @@ def camera_rays(camera: Camera, size: int) -> np.ndarray:
     return (rays / np.linalg.norm(rays, axis=-1, keepdims=True)).reshape(-1, 3)
 
 
+def project(camera: Camera, size: int, points: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (N, 2) as (column, row) of base-frame points (N, 3) in a size x size image."""
+    eye, target = np.array(camera.position), np.array(camera.target)
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    local = np.atleast_2d(points) - eye
+    depth = local @ forward
+    half = np.tan(camera.fov / 2)
+    u, v = (local @ right) / depth / half, (local @ up) / depth / half
+    return np.stack([(u + 1) / 2 * size - 0.5, (1 - v) / 2 * size - 0.5], axis=-1)
+
+
 def hit_box(origin: np.ndarray, rays: np.ndarray, centre: np.ndarray, half: np.ndarray,
             yaw: float) -> tuple[np.ndarray, np.ndarray]:
     """Ray distances (P,) to a box turned by `yaw` about z (inf on a miss) and the normals (P, 3)."""
