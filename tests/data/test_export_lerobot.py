@@ -92,8 +92,10 @@ def test_files_roll_over_by_size_and_chunk(branch_data, tmp_path, monkeypatch):
     """A file per episode once each passes the size limit, two files per chunk: the reader still finds every frame."""
     monkeypatch.setattr(lerobot_export, "DATA_FILE_MB", 0)
     monkeypatch.setattr(lerobot_export, "CHUNK_SIZE", 2)
+    (tmp_path / "small").mkdir()  # an existing empty folder is a fresh --out
     out = export(str(branch_data.data_dir / "cast_sim" / "1.0.0"), str(tmp_path / "small"), "lerobot", fps=FPS,
                  progress=False)
+    assert [p.name for p in tmp_path.iterdir()] == ["small"]  # no staging folder left beside it
     files = sorted((out / "data").glob("*/*.parquet"))
     assert len(files) == 15 and len({f.parent for f in files}) == 8
     _, episodes = read_lerobot(out)
