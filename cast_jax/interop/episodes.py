@@ -31,6 +31,10 @@ class NotACastDatasetError(InputError, ValueError):
     """--src is a TFDS dataset, but not of the CAST schema."""
 
 
+class UnexportableError(InputError, ValueError):
+    """The source holds what the target format cannot represent (frames of several sizes, no episodes at all)."""
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class ExportEpisode:
     """One episode as the exporters write it (module docstring for the fields and their shapes)."""

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from cast_jax.interop.episodes import ExportEpisode
+from cast_jax.interop.episodes import ExportEpisode, UnexportableError
 from cast_jax.interop.rlds_export import image_shape
 
 CODEBASE_VERSION = "v3.0"
@@ -154,7 +154,7 @@ def write_lerobot(out: Path, splits: Iterable[tuple[str, Iterable[ExportEpisode]
                   on_episode: Callable[[], object] | None = None) -> Path:
     """Writes the LeRobot v3.0 dataset of the module docstring into `out` (an empty folder); returns `out`.
 
-    ValueError naming the episode when its frames differ in shape from the first one's (one image feature).
+    UnexportableError naming the episode when its frames differ in shape from the first one's (one image feature).
     """
     import pandas as pd
     import pyarrow as pa
@@ -173,7 +173,8 @@ def write_lerobot(out: Path, splits: Iterable[tuple[str, Iterable[ExportEpisode]
             where = f"episode {episode.metadata['episode_id']!r} (split {split})"
             shape = shape or image_shape(episode.images[0])
             if {image_shape(image) for image in episode.images} != {shape}:
-                raise ValueError(f"{where}: its frames are not all {shape} (LeRobot's image feature has one shape)")
+                raise UnexportableError(f"{where}: its frames are not all {shape} (LeRobot's image feature has one "
+                                        "shape)")
             if writer is not None and path.stat().st_size > DATA_FILE_MB * 2**20:
                 writer.close()
                 writer = None
@@ -192,7 +193,7 @@ def write_lerobot(out: Path, splits: Iterable[tuple[str, Iterable[ExportEpisode]
                 on_episode()
         split_ranges[split] = f"{first_episode}:{len(rows)}"
     if writer is None:
-        raise ValueError(f"{out}: the source has no episodes to export")
+        raise UnexportableError("the source has no episodes to export")
     writer.close()
     episodes_path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
     episodes_path.parent.mkdir(parents=True)

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from cast_jax.interop.episodes import ExportEpisode
+from cast_jax.interop.episodes import ExportEpisode, UnexportableError
 
 EPISODES_PER_SHARD = 64
 
@@ -105,7 +105,7 @@ def write_rlds(
     """Writes `OUT/name/version` a shard at a time (EPISODES_PER_SHARD episodes in memory); returns that directory.
 
     `splits`: (split name, its episodes) in order; the first observed frame fixes the image feature's shape
-    and encoding (ValueError naming the episode when a later frame differs). `on_episode()` runs after each.
+    and encoding (UnexportableError naming the episode when a later frame differs). `on_episode()` runs after each.
     """
     import tensorflow_datasets as tfds
     from tensorflow_datasets.core import sequential_writer
@@ -129,7 +129,7 @@ def write_rlds(
                 started.add(split)
             shapes = {image_shape(image) for image in episode.images}
             if shapes != {shape}:
-                raise ValueError(f"episode {episode.metadata['episode_id']!r} (split {split}): frames of shape "
+                raise UnexportableError(f"episode {episode.metadata['episode_id']!r} (split {split}): frames of shape "
                                  f"{sorted(shapes - {shape})}; the dataset's are {shape} (an RLDS image feature has "
                                  "one shape)")
             batch.append(rlds_example(episode))
@@ -141,6 +141,6 @@ def write_rlds(
         if batch:
             writer.add_examples({split: batch})
     if writer is None:
-        raise ValueError(f"{out}: the source has no episodes to export")
+        raise UnexportableError("the source has no episodes to export")
     writer.close_all()
     return directory

@@ -11,10 +11,10 @@ import tensorflow_datasets as tfds
 from data_helpers import cast_source, hand_targets, pipeline_config
 
 from cast_jax import cli
-from cast_jax.data import testing
+from cast_jax.data import schema, testing
 from cast_jax.data.pipeline import DataPipeline
 from cast_jax.export_dataset import export, main
-from cast_jax.interop.episodes import NotACastDatasetError
+from cast_jax.interop.episodes import NotACastDatasetError, UnexportableError
 
 OXE_STEP_KEYS = {"observation", "action", "language_instruction", "reward", "discount", "is_first", "is_last",
                  "is_terminal"}
@@ -126,3 +126,13 @@ def test_a_dataset_of_another_layout_is_named(tmp_path):
     with pytest.raises(NotACastDatasetError, match=r"not a cast_jax dataset .* it lacks .*steps/is_observed"):
         export(str(bridge), str(tmp_path / "out"), "rlds")
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("fmt", ["rlds", "lerobot"])
+def test_frames_of_two_sizes_are_named_not_written(tmp_path, fmt):
+    episodes = [testing.tagged_episode("sim_office", f"ep{k}", k, 4, image_size=size, instructions=["stop"])
+                for k, size in enumerate([(32, 32), (24, 32)])]
+    src = schema.write_episodes(tmp_path / "src", "mixed", {"train": episodes})
+    with pytest.raises(UnexportableError, match=r"episode 'ep1' \(split train\).* \(32, 32, 3\)"):
+        export(str(src), str(tmp_path / "out"), fmt, progress=False)
+    assert not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["src"]
