@@ -37,7 +37,7 @@ from tqdm import tqdm
 from cast_jax import cli
 from cast_jax.data.schema import canonical_records, encode_image
 from cast_jax.sim.files import prepare_output_dir
-from cast_jax.tabletop.constants import IMAGE_SIZE
+from cast_jax.tabletop.constants import ACTION_DIM, IMAGE_SIZE, STATE_DIM
 from cast_jax.tabletop.demos import Demo, scripted_demo
 from cast_jax.tabletop.render import Camera, project
 from cast_jax.tabletop.scene import scene_to_dict
@@ -52,9 +52,9 @@ def bridge_features(image_size: int):
     step = tfds.features.FeaturesDict({
         "observation": tfds.features.FeaturesDict({
             "image_0": tfds.features.Image(shape=(image_size, image_size, 3), encoding_format="jpeg"),
-            "state": tfds.features.Tensor(shape=(7,), dtype=np.float32),
+            "state": tfds.features.Tensor(shape=(STATE_DIM,), dtype=np.float32),
         }),
-        "action": tfds.features.Tensor(shape=(7,), dtype=np.float32),
+        "action": tfds.features.Tensor(shape=(ACTION_DIM,), dtype=np.float32),
         "language_instruction": tfds.features.Text(),
         "reward": tfds.features.Scalar(dtype=np.float32),
         "discount": tfds.features.Scalar(dtype=np.float32),

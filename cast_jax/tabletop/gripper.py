@@ -111,12 +111,12 @@ def support_below(scene: Scene, positions: np.ndarray, point: np.ndarray) -> int
     return NOT_HELD
 
 
-def footprint_contains(item: Item, centre: np.ndarray, point: np.ndarray, margin: float = 0.0) -> bool:
-    """Whether `point` (2,) lies inside `item`'s footprint centred at `centre` (2,), shrunk by `margin`."""
+def footprint_contains(item: Item, centre: np.ndarray, point: np.ndarray) -> bool:
+    """Whether `point` (2,) lies inside `item`'s footprint centred at `centre` (2,)."""
     offset = np.abs(np.asarray(point, dtype=np.float64) - centre)
     if item.spec.shape == "box":
-        return bool(np.all(offset <= np.array(item.spec.size) - margin))
-    return bool(np.hypot(*offset) <= item.spec.size[0] - margin)
+        return bool(np.all(offset <= np.array(item.spec.size)))
+    return bool(np.hypot(*offset) <= item.spec.size[0])
 
 
 def release(scene: Scene, positions: np.ndarray, index: int) -> np.ndarray:
@@ -132,7 +132,7 @@ def release(scene: Scene, positions: np.ndarray, index: int) -> np.ndarray:
 def step(scene: Scene, state: ArmState, action: np.ndarray) -> ArmState:
     """The state after one control step of `action` (7,) (see the module docstring for the rules)."""
     action = clip_action(action)
-    pose = clip_pose(state.pose + np.append(action[:3], action[3:6]))
+    pose = clip_pose(state.pose + action[:6])
     closed = action[6] < GRIPPER_THRESHOLD
     positions, held, offset = state.positions, state.held, state.grasp_offset
     if closed and state.is_open and held == NOT_HELD:

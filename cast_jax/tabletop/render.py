@@ -27,7 +27,7 @@ _SHADOW_RADIUS = 0.025  # metres
 _FINGER_HALF = np.array([0.006, 0.004, 0.022])  # half sizes along the gripper's x, y, z
 _FINGER_GAP = (0.008, 0.032)  # metres from the axis to each finger, closed and open
 _PALM = (np.array([0.0, 0.0, 0.055]), np.array([0.014, 0.045, 0.011]))  # centre above the tips, half sizes
-_LINK = (np.array([-0.06, 0.0, 0.09]), np.array([0.08, 0.016, 0.016]))  # the forearm, towards the base
+_LINK = (np.array([-0.04, 0.0, 0.085]), np.array([0.05, 0.014, 0.014]))  # the forearm, towards the base
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,13 +39,18 @@ class Camera:
     fov: float = float(np.radians(56.0))
 
 
-def camera_rays(camera: Camera, size: int) -> np.ndarray:
-    """Unit ray directions (size * size, 3), row-major from the top-left pixel, in the base frame."""
+def camera_basis(camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The camera's position and its forward, right and up unit vectors, each (3,), in the base frame."""
     eye, target = np.array(camera.position), np.array(camera.target)
     forward = (target - eye) / np.linalg.norm(target - eye)
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
+    return eye, forward, right, np.cross(right, forward)
+
+
+def camera_rays(camera: Camera, size: int) -> np.ndarray:
+    """Unit ray directions (size * size, 3), row-major from the top-left pixel, in the base frame."""
+    _, forward, right, up = camera_basis(camera)
     half = np.tan(camera.fov / 2)
     u = ((np.arange(size) + 0.5) / size * 2 - 1) * half  # left to right
     v = (1 - (np.arange(size) + 0.5) / size * 2) * half  # top to bottom
@@ -55,11 +60,7 @@ def camera_rays(camera: Camera, size: int) -> np.ndarray:
 
 def project(camera: Camera, size: int, points: np.ndarray) -> np.ndarray:
     """Pixel coordinates (N, 2) as (column, row) of base-frame points (N, 3) in a size x size image."""
-    eye, target = np.array(camera.position), np.array(camera.target)
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
+    eye, forward, right, up = camera_basis(camera)
     local = np.atleast_2d(points) - eye
     depth = local @ forward
     half = np.tan(camera.fov / 2)

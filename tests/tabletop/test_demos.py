@@ -4,6 +4,7 @@ import pytest
 from cast_jax.tabletop import labels
 from cast_jax.tabletop.demos import scripted_demo
 from cast_jax.tabletop.goals import Goal
+from cast_jax.tabletop.planner import PHASES
 
 
 def test_demos_are_deterministic_bit_for_bit_and_succeed():
@@ -49,5 +50,6 @@ def test_subtask_of_every_phase(table):
     assert labels.subtask(table, goal, "drop", held="green cup") == "release the green cup"
     placing = labels.subtask(table, Goal("cup_green", "plate_yellow"), "release")
     assert placing == "place the green cup on the yellow plate"
+    assert all(labels.subtask(table, goal, phase, held="green cup") for phase in PHASES)
     with pytest.raises(ValueError, match="unknown planner phase"):
         labels.subtask(table, goal, "dance")

@@ -5,7 +5,7 @@ import pytest
 
 from cast_jax.sim.world import COLOURS
 from cast_jax.tabletop.gripper import initial_state, step
-from cast_jax.tabletop.render import Camera, Renderer, camera_rays
+from cast_jax.tabletop.render import Camera, Renderer, camera_rays, project
 from cast_jax.tabletop.scene import generate_scene
 
 
@@ -49,3 +49,10 @@ def test_render_speed():
     for _ in range(20):
         renderer.render(state)
     assert 20 / (time.perf_counter() - start) > 20  # frames per second on a busy 2-core machine
+
+
+def test_projection_inverts_the_rays():
+    camera, size = Camera(), 17
+    rays = camera_rays(camera, size).reshape(size, size, 3)
+    points = np.array(camera.position) + 0.4 * np.stack([rays[3, 11], rays[9, 2]])
+    np.testing.assert_allclose(project(camera, size, points), [[11, 3], [2, 9]], atol=1e-9)
