@@ -136,3 +136,15 @@ def test_frames_of_two_sizes_are_named_not_written(tmp_path, fmt):
     with pytest.raises(UnexportableError, match=r"episode 'ep1' \(split train\).* \(32, 32, 3\)"):
         export(str(src), str(tmp_path / "out"), fmt, progress=False)
     assert not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+
+
+def test_a_gnm_build_exports_under_its_name_and_config(gnm_data, tmp_path):
+    directory = export(gnm_data.builder.data_dir, str(tmp_path / "oxe"), "rlds", progress=False)
+    assert directory == tmp_path / "oxe" / "gnm_test" / "1.0.0"
+    episodes = read_oxe(str(tmp_path / "oxe"), "gnm_test")
+    assert set(episodes) == set(gnm_data.truth)
+    for eid, truth in gnm_data.truth.items():
+        got = episodes[eid]
+        assert [testing.decode_frame_tag(im) for im in got["image"]] == [(truth.tag, t) for t in
+                                                                         range(len(truth.positions))]
+        np.testing.assert_allclose(got["state"][:, :2], truth.positions, atol=1e-5)
