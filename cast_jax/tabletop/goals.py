@@ -1,4 +1,5 @@
-"""What an instruction asks for, as a `Goal`, both ways: writing instructions and reading them.
+"""What an instruction asks for, as a `Goal`, both ways: writing instructions and reading them; and
+which other goals a scene affords (the counterfactual tasks an oracle labeler proposes).
 
 The tasks, the oracle and the scripted demonstrations all speak through here, so an instruction the
 oracle reads (a counterfactual one included) means exactly what the task that wrote it checks.
@@ -69,3 +70,19 @@ def parse(scene: Scene, instruction: str) -> Goal:
         names = ", ".join(i.name for i in scene.objects)
         raise InstructionError(f"instruction {instruction!r} names none of the scene's objects ({names})")
     return Goal(objects[0].id, vessels[0].id if vessels else "")
+
+
+def counterfactuals(scene: Scene, goal: Goal, held: str = "") -> list[Goal]:
+    """Other goals the scene affords at a decision point, each different from `goal`.
+
+    With an object `held` (its id) only goals for that object remain (put it elsewhere, or just hold it);
+    otherwise: the same object into every other vessel, every other object into the goal's vessel, and
+    picking up every other object, in that order.
+    """
+    vessels = [v.id for v in scene.vessels]
+    if held:
+        return [g for g in (Goal(held), *(Goal(held, v) for v in vessels)) if g != goal]
+    same_object = [Goal(goal.object, v) for v in vessels if v != goal.vessel]
+    same_vessel = [Goal(o.id, goal.vessel) for o in scene.objects if o.id != goal.object] if goal.is_put else []
+    picks = [Goal(o.id) for o in scene.objects if o.id != goal.object]
+    return [*same_object, *same_vessel, *picks]

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cast_jax.tabletop.goals import Goal, InstructionError, describe, parse
+from cast_jax.tabletop.goals import Goal, InstructionError, counterfactuals, describe, parse
 from cast_jax.tabletop.tasks import TASKS, build_trial, select_tasks
 
 
@@ -37,3 +37,15 @@ def test_instructions_round_trip_and_counterfactuals_parse(table):
     assert parse(table, "pick up the cup") == Goal("cup_green")  # unique kind: its name alone is enough
     with pytest.raises(InstructionError, match="names none of the scene's objects"):
         parse(table, "pick up the purple frog")
+
+
+def test_counterfactual_goals(table):
+    put = Goal("block_red", "bowl_blue")
+    assert counterfactuals(table, put) == [Goal("block_red", "plate_yellow"), Goal("cup_green", "bowl_blue"),
+                                           Goal("cup_green")]
+    assert counterfactuals(table, Goal("block_red")) == [Goal("block_red", "bowl_blue"),
+                                                         Goal("block_red", "plate_yellow"), Goal("cup_green")]
+    holding = counterfactuals(table, put, held="block_red")
+    assert holding == [Goal("block_red"), Goal("block_red", "plate_yellow")]
+    for goal in counterfactuals(table, put):  # each one an instruction the parser reads back
+        assert parse(table, describe(table, goal)) == goal
