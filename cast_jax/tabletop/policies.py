@@ -14,9 +14,10 @@ import numpy as np
 
 from cast_jax.tabletop import goals, gripper, planner
 from cast_jax.tabletop.constants import GRIPPER_THRESHOLD, MAX_ROTATION, MAX_TRANSLATION
+from cast_jax.tabletop.demos import MAX_STEPS, demo_setup
 from cast_jax.tabletop.gripper import ArmState
 from cast_jax.tabletop.scene import Scene
-from cast_jax.tabletop.tasks import TaskTrial, build_trial, select_tasks
+from cast_jax.tabletop.tasks import TaskTrial
 
 ActFn = Callable[[np.ndarray, str], np.ndarray]
 
@@ -96,32 +97,31 @@ class RandomPolicy:
 
 
 class MeanActionPolicy:
-    """Replays one constant action, whatever it sees or is told: by default the oracle's mean action.
+    """Replays one constant action, whatever it sees or is told: by default the demonstrations' mean action.
 
-    The mean is over the oracle's own rollouts of every task's first `trials` trials (no rendering), so
-    it is what a model that ignores its inputs would learn from demonstrations under a squared loss.
+    The mean is over the scripted demonstrations `0 .. demos - 1` (`demos.demo_setup`, planned without
+    rendering), so it is what a model that ignores its inputs would learn from them under a squared loss.
     """
 
-    def __init__(self, action: np.ndarray | None = None, trials: int = 2, seed: int = 0) -> None:
-        self.action = mean_oracle_action(trials, seed) if action is None else np.asarray(action, np.float64)
+    def __init__(self, action: np.ndarray | None = None, demos: int = 50) -> None:
+        self.action = mean_demo_action(demos) if action is None else np.asarray(action, np.float64)
 
     def __call__(self, image: np.ndarray, instruction: str) -> np.ndarray:
         return self.action.copy()
 
 
-def mean_oracle_action(trials: int, seed: int) -> np.ndarray:
-    """The mean (7,) of the planner's actions over `trials` trials of every task (gripper thresholded)."""
+def mean_demo_action(count: int) -> np.ndarray:
+    """The mean (7,) of the planner's actions in the first `count` demonstrations (gripper thresholded)."""
     actions = []
-    for name in select_tasks():
-        for index in range(trials):
-            trial = build_trial(name, seed, index)
-            state = gripper.initial_state(trial.scene, trial.start)
-            for _ in range(trial.max_steps):
-                action, phase = planner.plan(trial.scene, state, trial.goal)
-                actions.append(action)
-                if phase == "done":
-                    break
-                state = gripper.step(trial.scene, state, action)
+    for seed in range(count):
+        scene, goal, start, config = demo_setup(seed)
+        state = gripper.initial_state(scene, start)
+        for _ in range(MAX_STEPS):
+            action, phase = planner.plan(scene, state, goal, config)
+            actions.append(action)
+            if phase == "done":
+                break
+            state = gripper.step(scene, state, action)
     mean = np.mean(actions, axis=0)
     mean[6] = 1.0 if mean[6] >= GRIPPER_THRESHOLD else 0.0
     return mean

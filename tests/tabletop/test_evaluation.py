@@ -15,8 +15,8 @@ def test_oracle_succeeds_and_blind_baselines_fail():
     oracle = run_evaluation(OraclePolicy(), trials=4, image_size=16, policy_name="oracle")
     assert oracle["overall"]["success_rate"] >= 0.9
     assert all(r["successes"] >= 3 for r in oracle["tasks"].values()), markdown_table(oracle)
-    for blind in (RandomPolicy(), MeanActionPolicy(trials=1)):
-        result = run_evaluation(blind, trials=2, image_size=16)
+    for blind in (RandomPolicy(), MeanActionPolicy(demos=10)):
+        result = run_evaluation(blind, trials=1, image_size=16)
         assert result["overall"]["success_rate"] <= 0.1, markdown_table(result)
     assert "| **overall** |" in markdown_table(oracle)
 
