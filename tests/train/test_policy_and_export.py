@@ -159,3 +159,25 @@ def test_init_from_an_exported_run_restores_its_weights(reference_run, session_d
     loaded = task.load_pretrained(state.params)
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), loaded, policy.params)
     assert all(jax.tree.leaves(jax.tree.map(lambda a, s: a.sharding == s, loaded, run.shardings.params)))
+
+
+@pytest.mark.parity
+def test_hf_export_loads_with_auto_processor(reference_run, policy, tmp_path):
+    """The exported run's processor gives the image and prompt tokens `policy.act` feeds the model (the full
+    processor -> generate -> action_tokenizer.json path is tests/weights/test_processor.py)."""
+    transformers = pytest.importorskip("transformers")
+    from cast_jax.export_hf import export
+
+    processor = transformers.AutoProcessor.from_pretrained(export(str(reference_run), str(tmp_path / "hf")))
+    image = policy.preprocess_image(_images()[0])  # at the model's resolution
+    prompt = policy.tokenizer.prompt_template.format(instruction="turn left")
+    inputs = processor(images=image, text=prompt, return_tensors="np")
+    np.testing.assert_allclose(inputs["pixel_values"][0].transpose(1, 2, 0), image / 127.5 - 1, atol=1e-6)
+    ours = policy.inputs(image[None], ["turn left"])
+    ids = ours.tokens[0][ours.input_mask[0]]
+    num_patches = policy.model_config.vision.num_patches
+    expected = [policy.model_config.vocab.image_token_id] * num_patches + ids.tolist()
+    # All but the final newline: this run's tiny sentencepiece model has "\n" at another id than PaliGemma's 108,
+    # which cast_jax's prompt layout writes.
+    assert inputs["input_ids"][0].tolist()[:-1] == expected[:-1]
+    assert (inputs["token_type_ids"] == 0).all() and inputs["attention_mask"].all()
