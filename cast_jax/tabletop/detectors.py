@@ -16,7 +16,7 @@ REST_TOLERANCE = 1e-6  # metres: how close to the vessel's floor counts as resti
 def picked_up(scene: Scene, state: ArmState, object_id: str) -> bool:
     """The object is in the closed gripper and its bottom is at least LIFT_HEIGHT above the table."""
     index = scene.index(object_id)
-    return state.held == index and not state.is_open and state.positions[index, 2] >= LIFT_HEIGHT
+    return bool(state.held == index and not state.is_open and state.positions[index, 2] >= LIFT_HEIGHT)
 
 
 def placed(scene: Scene, state: ArmState, object_id: str, vessel_id: str) -> bool:
@@ -27,4 +27,4 @@ def placed(scene: Scene, state: ArmState, object_id: str, vessel_id: str) -> boo
     position, base = state.positions[index], state.positions[vessel]
     floor = base[2] + scene.items[vessel].spec.floor
     over = footprint_contains(scene.items[vessel], base[:2], position[:2])
-    return over and abs(position[2] - floor) <= REST_TOLERANCE
+    return bool(over and abs(position[2] - floor) <= REST_TOLERANCE)

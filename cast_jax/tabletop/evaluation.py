@@ -4,20 +4,23 @@ A trial ends when its goal has held for SETTLE_STEPS consecutive steps or after 
 it succeeds when the goal holds in its last state (a pick: still holding the lifted object; a put: the
 object resting in or on the vessel).
 
-    python -m cast_jax.tabletop.evaluation --policy=oracle --trials=10
+    python -m cast_jax.tabletop.evaluation --policy=oracle --trials=10 [--tasks=distractors,...] [--out=DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
 from cast_jax import cli
 from cast_jax.errors import InputError
+from cast_jax.sim.files import prepare_output_dir
 from cast_jax.tabletop import gripper
 from cast_jax.tabletop.constants import ACTION_DIM, IMAGE_SIZE
 from cast_jax.tabletop.policies import BUILTIN_POLICIES, ActFn
@@ -73,14 +76,17 @@ def run_trial(policy: ActFn, trial: TaskTrial, image_size: int = IMAGE_SIZE) -> 
 
 
 def run_evaluation(policy: ActFn, tasks: Sequence[str] | None = None, trials: int = 10, seed: int = 0,
-                   image_size: int = IMAGE_SIZE, policy_name: str = "policy") -> dict:
+                   image_size: int = IMAGE_SIZE, policy_name: str = "policy",
+                   out_dir: str | Path | None = None) -> dict:
     """Every selected task's `trials` seeded trials; returns per-task results and tallies.
 
     Returns {"tasks": {name: {instruction per trial, successes, trials, success_rate, runs}},
-    "groups": {"<category>/<variant>": tally}, "overall": tally, plus the settings}.
+    "groups": {"<category>/<variant>": tally}, "overall": tally, plus the settings}; with `out_dir` (new or
+    empty) also writes them there as results.json and results.md.
     """
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
+    out = prepare_output_dir(out_dir) if out_dir is not None else None
     results: dict = {"policy": policy_name, "seed": seed, "trials_per_task": trials, "image_size": image_size,
                      "tasks": {}}
     for name in select_tasks(tasks):
@@ -99,6 +105,9 @@ def run_evaluation(policy: ActFn, tasks: Sequence[str] | None = None, trials: in
     }
     results["groups"] = {k: v for k, v in results["groups"].items() if v["trials"]}
     results["overall"] = _tally(list(rows))
+    if out is not None:
+        (out / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+        (out / "results.md").write_text(markdown_table(results))
     return results
 
 
@@ -124,13 +133,14 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--image_size", type=int, default=IMAGE_SIZE)
+    parser.add_argument("--out", default=None, help="new or empty folder for results.json and results.md")
     args = parser.parse_args(argv)
     try:
         selected = select_tasks(args.tasks.split(",")) if args.tasks else None
     except ValueError as err:
         raise InputError(str(err)) from err
     results = run_evaluation(BUILTIN_POLICIES[args.policy](), selected, args.trials, args.seed, args.image_size,
-                             args.policy)
+                             args.policy, args.out)
     print(markdown_table(results), end="")
     return results
 

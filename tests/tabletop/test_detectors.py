@@ -14,7 +14,8 @@ def with_block(table, position, held=NOT_HELD, gripper=1.0) -> ArmState:
 
 
 def test_picked_up_needs_holding_closed_and_lifted(table):
-    assert detectors.picked_up(table, with_block(table, [0.35, 0.1, 0.05], held=0, gripper=0.0), "block_red")
+    lifted = detectors.picked_up(table, with_block(table, [0.35, 0.1, 0.05], held=0, gripper=0.0), "block_red")
+    assert lifted is True  # a Python bool: results are counted and written as JSON
     assert not detectors.picked_up(table, with_block(table, [0.35, 0.1, 0.02], held=0, gripper=0.0), "block_red")
     assert not detectors.picked_up(table, with_block(table, [0.35, 0.1, 0.05]), "block_red")  # not held
     assert not detectors.picked_up(table, with_block(table, [0.35, 0.1, 0.05], held=0, gripper=0.0), "cup_green")

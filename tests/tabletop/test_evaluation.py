@@ -1,10 +1,20 @@
 """The oracle solves the tasks; blind baselines do not; a policy that ignores names fails with distractors."""
 
+import json
+
 import numpy as np
 import pytest
 
+from cast_jax.errors import InputError
 from cast_jax.tabletop import planner
-from cast_jax.tabletop.evaluation import PolicyOutputError, check_action, markdown_table, run_evaluation, run_trial
+from cast_jax.tabletop.evaluation import (
+    PolicyOutputError,
+    check_action,
+    main,
+    markdown_table,
+    run_evaluation,
+    run_trial,
+)
 from cast_jax.tabletop.goals import Goal, describe
 from cast_jax.tabletop.gripper import initial_state, step
 from cast_jax.tabletop.policies import GuessingOraclePolicy, MeanActionPolicy, OraclePolicy, RandomPolicy
@@ -62,3 +72,13 @@ def test_policy_output_is_checked():
         check_action("left", "t")
     with pytest.raises(PolicyOutputError, match="pick/block/clean step 0"):
         run_trial(lambda image, text: np.zeros(3), build_trial("pick/block/clean", 0, 0), image_size=16)
+
+
+def test_command_line_writes_results(tmp_path, capsys):
+    results = main(["--policy=oracle", "--tasks=pick/cup/distractors", "--trials=2", "--image_size=16",
+                    f"--out={tmp_path / 'eval'}"])
+    assert results["overall"] == {"successes": 2, "trials": 2, "success_rate": 1.0}
+    assert json.loads((tmp_path / "eval" / "results.json").read_text())["overall"] == results["overall"]
+    assert (tmp_path / "eval" / "results.md").read_text() == capsys.readouterr().out
+    with pytest.raises(InputError, match="unknown task 'fly'"):
+        main(["--tasks=fly"])
