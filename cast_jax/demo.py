@@ -36,7 +36,7 @@ EXPLORED = "sim_explored"  # the unlabeled trajectories as RLDS, under <generate
 ATOMIC_VAL_EVERY = 10  # every 10th trajectory is held out of the atomic policy's training
 # Part of every cache key: bump it whenever the world, the explorer or the augmentation changes what steps 1-3
 # produce, so that no run trains on data cached by older code.
-DATA_VERSION = 6
+DATA_VERSION = 7
 
 
 def _log(started: float, message: str) -> None:

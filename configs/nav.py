@@ -63,7 +63,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         # below are where it caches that data for the default demo fields (cast_jax.demo.data_root).
         c.demo = ml_collections.ConfigDict({"num_trajectories": 60, "image_size": 64, "atomic_steps": 800,
                                             "augment": "demo"})  # augment: the configs/augment.py variant
-        demo_root = f"{common.DEFAULT_CACHE_DIR}/demo/v6_n60_s0_px64_a800_demo"
+        demo_root = f"{common.DEFAULT_CACHE_DIR}/demo/v7_n60_s0_px64_a800_demo"
         c.data.data_dir = f"{demo_root}/augmented/tfds"
         c.data.datasets = "sim_cast"
         c.data.branch_weights = ml_collections.ConfigDict({"hindsight": 1.0, "counterfactual": 1.0})
@@ -89,7 +89,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     if variant == "sim":
         c = get_config("demo")
         c.demo.num_trajectories, c.demo.augment = 300, "sim"
-        sim_root = f"{common.DEFAULT_CACHE_DIR}/demo/v6_n300_s0_px64_a800_sim"
+        sim_root = f"{common.DEFAULT_CACHE_DIR}/demo/v7_n300_s0_px64_a800_sim"
         c.data.data_dir = f"{sim_root}/augmented/tfds"
         c.tokenizer.train_corpus = f"{sim_root}/instructions.txt"
         c.data.branch_weights = ml_collections.ConfigDict(CAST_MIXTURE)

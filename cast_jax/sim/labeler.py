@@ -18,7 +18,7 @@ import numpy as np
 
 from cast_jax import atomic_commands as ac
 from cast_jax.atomic_commands import AtomicCommand
-from cast_jax.sim import detectors, geometry
+from cast_jax.sim import detectors, geometry, references
 from cast_jax.sim.constants import ACTION_HORIZON, ROBOT_RADIUS
 from cast_jax.sim.scene import Scene, load_trajectory
 from cast_jax.sim.world import SceneObject
@@ -101,24 +101,23 @@ class OracleLabeler:
         labels: list[str] = []
         seen_at_start = {o.id for o, _, _ in self._visible(start)}
         for obj in self.world.objects:
-            ref = self.world.reference(obj)
-            if ref is None:
-                continue
+            refs = references.object_references(self.world, obj, self.pose(start))
             d = obj.distance(p)
             if d[-1] <= detectors.REACH_DISTANCE and d[0] - d[-1] >= 1.0:  # ends where the benchmark says reached
-                labels.append(f"move to {ref}")
+                labels += [f"move to {ref}" for ref in refs]
             elif obj.id in seen_at_start and d[0] - d[-1] >= 1.0:
                 for side in ("left", "right"):
                     if detectors.beside(self.world, rollout, obj.id, side):
-                        labels.append(f"move to the {side} of {ref}")
+                        labels += [f"move to the {side} of {ref}" for ref in refs]
             closest = int(np.argmin(d))
             if d[closest] <= 1.2 and 0 < closest < len(p) - 3 and d[-1] > d[closest] + 0.5:
                 local = geometry.to_robot_frame(obj.position, self.pose(start + closest))
                 if abs(local[1]) > abs(local[0]):  # beside the robot at the closest point
-                    labels.append(f"move past {ref} on the {'left' if local[1] > 0 else 'right'}")
+                    labels += [f"move past {ref} on the {'left' if local[1] > 0 else 'right'}" for ref in refs]
         for structure in self.world.structures:
             if detectors.along(self.world, rollout, (structure.id,)):
-                labels.append(self._structure_phrase(structure, self._structure_lateral(structure, p, start)))
+                lateral = self._structure_lateral(structure, p, start)
+                labels += [_follow(name) for name in references.structure_names(self.world, structure, lateral)]
         turn = float(geometry.wrap_angle(self.yaws[end] - self.yaws[start]))
         travel = geometry.path_length(p)
         if abs(turn) > 1.2:
@@ -160,20 +159,21 @@ class OracleLabeler:
         if not 0 <= frame < len(self.yaws):
             raise ValueError(f"frame {frame} outside [0, {len(self.yaws)})")
         pose, executed = self.pose(frame), self.executed_command(frame)
-        visible = [(o, b, d) for o, b, d in self._visible(frame) if self.world.reference(o)]
+        visible = [(refs, b, d) for o, b, d in self._visible(frame)
+                   if (refs := references.object_references(self.world, o, pose))]
         out = []
-        for command in AtomicCommand:
+        for k, command in enumerate(AtomicCommand):
             if command == executed:
                 continue
             path = primitive_path(pose, command, self.scene.waypoint_spacing)
             if self.world.clearance(path).min() < ROBOT_RADIUS:
                 continue  # that motion would collide here
-            phrase = self._phrase(command, visible, pose)
+            phrase = self._phrase(command, visible, pose, variant=frame + k)
             if phrase is not None:
                 out.append(Counterfactual(command, phrase))
         return out
 
-    def _phrase(self, command: AtomicCommand, visible: list, pose: np.ndarray) -> str | None:
+    def _phrase(self, command: AtomicCommand, visible: list, pose: np.ndarray, variant: int = 0) -> str | None:
         """The instruction a command starts, grounded in what is in view, task-level where it can be.
 
         The paper's VLM answers with instructions a person would give ("turn right at the orange table",
@@ -182,9 +182,11 @@ class OracleLabeler:
         goes ("move to the left of the pillar") or is the goal of going forward, and a structure running beside
         the robot is followed ("move along the glass wall on the left"). Only where nothing fits does the
         instruction fall back to the command itself; a stop with nothing in front of it is no instruction (None).
+        `visible` holds (phrases, bearing, distance) per object in view; where an object or structure has several
+        phrases ("the green bench", "the bench next to the pole"), `variant` picks one, as a VLM's wording varies.
         """
         def first(condition) -> str | None:
-            return next((self.world.reference(o) for o, b, d in visible if condition(b, d)), None)
+            return next((refs[variant % len(refs)] for refs, b, d in visible if condition(b, d)), None)
 
         if command in (AtomicCommand.TURN_LEFT, AtomicCommand.TURN_RIGHT):
             side = 1.0 if command == AtomicCommand.TURN_LEFT else -1.0
@@ -198,17 +200,18 @@ class OracleLabeler:
             ref = first(lambda b, d: abs(b) <= VEER_BEARING and d < PASS_RANGE)
             if ref:
                 return f"move to the {word} of {ref}"
-            return self._structure_alongside(pose, lambda lateral: side * lateral > ALONG_NEAR) or \
+            return self._structure_alongside(pose, lambda lateral: side * lateral > ALONG_NEAR, variant) or \
                 f"veer slightly {word}"
         if command == AtomicCommand.GO_FORWARD:
             ref = first(lambda b, d: abs(b) <= VEER_BEARING and d < GOAL_RANGE)
             if ref:
                 return f"move to {ref}"
-            return self._structure_alongside(pose, lambda lateral: abs(lateral) <= ALONG_NEAR) or "go straight ahead"
+            return self._structure_alongside(pose, lambda lateral: abs(lateral) <= ALONG_NEAR, variant) or \
+                "go straight ahead"
         ref = first(lambda b, d: abs(b) < 0.5 and d < 1.5)
         return f"stop in front of {ref}" if ref else None
 
-    def _structure_alongside(self, pose: np.ndarray, lateral_ok) -> str | None:
+    def _structure_alongside(self, pose: np.ndarray, lateral_ok, variant: int = 0) -> str | None:
         """The instruction to follow a structure (with members: walls, windows, a hedge, rows of chairs) whose
         guide runs roughly along the robot's heading, at least 2 m on ahead, within ALONG_REACH sideways, at a
         lateral offset (> 0 left, metres) that `lateral_ok` accepts; else None."""
@@ -225,14 +228,11 @@ class OracleLabeler:
             parallel = abs(seg[k, 1]) < 0.5 * abs(seg[k, 0])
             if (np.hypot(*nearest[k]) <= ALONG_REACH and parallel and local[:, 0].max() >= 2.0
                     and lateral_ok(lateral)):
-                return self._structure_phrase(structure, lateral)
+                names = references.structure_names(self.world, structure, lateral)
+                return _follow(names[variant % len(names)])
         return None
 
-    def _structure_phrase(self, structure, lateral: float) -> str:
-        """"move along the glass wall on the left", "move along the corridor on the right", "move between the
-        rows of chairs": the side of walls and corridors is where they are from the robot (`lateral` > 0 left)."""
-        name = structure.name.split(" on the ")[0]
-        if name.startswith("rows of"):
-            return f"move between the {name}"
-        walls = not structure.members or any(m.startswith("wall") for m in structure.members)
-        return f"move along the {name}" + (f" on the {'left' if lateral > 0 else 'right'}" if walls else "")
+
+def _follow(name: str) -> str:
+    """"move along the glass wall on the left", "move between the rows of chairs"."""
+    return f"move between {name}" if name.startswith("the rows of") else f"move along {name}"

@@ -93,13 +93,17 @@ def test_counterfactual_grounding(room):
 
 
 def test_counterfactuals_follow_a_structure_beside_the_robot(room):
+    """A wall is named with its side, and also without where no other structure shares its name; the wording
+    varies over decision points (frames), so both phrasings reach the training data."""
+    def phrases(lab, command):
+        return {next(c.instruction for c in lab.counterfactuals(f) if c.command == command) for f in (0, 1)}
+
+    both = {"move along the white wall on the right", "move along the white wall"}
     beside = labeler_for(room, np.full((12, 2), [1.0, -2.0]), np.zeros(12))  # the wall's guide 0.3 m right
-    assert {c.command: c.instruction for c in beside.counterfactuals(0)}[AtomicCommand.GO_FORWARD] == (
-        "move along the white wall on the right")
+    assert phrases(beside, AtomicCommand.GO_FORWARD) == both
     off = labeler_for(room, np.full((12, 2), [1.0, -1.2]), np.zeros(12))  # 1.1 m off it: veer toward it
-    phrases = {c.command: c.instruction for c in off.counterfactuals(0)}
-    assert phrases[AtomicCommand.ADJUST_RIGHT] == "move along the white wall on the right"
-    assert phrases[AtomicCommand.GO_FORWARD] == "go straight ahead"
+    assert phrases(off, AtomicCommand.ADJUST_RIGHT) == both
+    assert phrases(off, AtomicCommand.GO_FORWARD) == {"go straight ahead"}
     across = labeler_for(room, np.full((12, 2), [1.0, -2.0]), np.full(12, np.pi / 2))  # facing away from it
     assert "wall" not in " ".join(c.instruction for c in across.counterfactuals(0))
 

@@ -74,7 +74,7 @@ def test_a_leading_tilde_is_expanded_in_every_string_field(monkeypatch, tmp_path
     c = config_from_args("nav:demo", [("tokenizer.train_corpus", "~/x.txt"), ("workdir", "~")])
     assert c.tokenizer.train_corpus == str(tmp_path / "x.txt") and c.workdir == str(tmp_path)
     assert c.cache_dir == str(tmp_path / ".cache/cast_jax")
-    assert c.data.data_dir == str(tmp_path / ".cache/cast_jax/demo/v6_n60_s0_px64_a800_demo/augmented/tfds")
+    assert c.data.data_dir == str(tmp_path / ".cache/cast_jax/demo/v7_n60_s0_px64_a800_demo/augmented/tfds")
     assert c.data.data_dir == str(demo.data_root(c) / "augmented" / "tfds")  # where the demo caches its data
 
     path = tmp_path / "refs.py"

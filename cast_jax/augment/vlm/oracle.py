@@ -35,7 +35,7 @@ from cast_jax.augment.vlm.base import COUNTERFACTUAL, DESCRIBE, FILTER, SUMMARIZ
 from cast_jax.sim.labeler import Counterfactual, OracleLabeler
 
 # Part of the backends' names, hence of their answer stores: bump it when answers change.
-ORACLE_VERSION = 2
+ORACLE_VERSION = 3
 
 
 class _AllFeasibleLabeler(OracleLabeler):
