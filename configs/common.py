@@ -104,12 +104,15 @@ def tiny_model(c: ml_collections.ConfigDict, image_size: int = 28) -> None:
 
 
 def data_fields(c: ml_collections.ConfigDict, *, datasets: str, branch_weights: dict[str, float],
-                metres_per_unit: float) -> None:
+                metres_per_unit: float, standardize: str = "cast") -> None:
     """The input pipeline's fields (cast_jax/data via cast_jax/tasks/pipeline_stream.py)."""
     c.data = ml_collections.ConfigDict()
     c.data.source = "rlds"  # "rlds" (cast_jax/data) or "synthetic" (cast_jax/tasks/synthetic.py)
     c.data.data_dir = ""  # TFDS folder holding the built datasets (local or gs://)
     c.data.datasets = datasets  # comma-separated RLDS dataset names under data_dir
+    # The datasets' layout (cast_jax.data.rlds.STANDARDIZERS): "cast" (CAST schema, navigation poses),
+    # "cast_manip" (CAST schema with 7-D actions), "bridge" (Open X-Embodiment Bridge, originals only), "navbench".
+    c.data.standardize = standardize
     c.data.branch_weights = ml_collections.ConfigDict(branch_weights)  # one source per branch with weight > 0
     c.data.train_split = "train"
     c.data.eval_split = "val"

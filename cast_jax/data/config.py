@@ -36,10 +36,10 @@ class DataSource:
       name: RLDS dataset under `data_dir`, optionally "name/config" and ":version" ("gnm/img224:1.0.0").
       data_dir: local path or gs:// URL.
       split: a TFDS split expression ("train", "val", "train[:90%]").
-      standardize: a built-in standardizer name ("cast", "bridge", "navbench"; see rlds.STANDARDIZERS)
-        or a `cast_jax.data.rlds.Standardizer` for new data.
+      standardize: a built-in standardizer name ("cast", "cast_manip", "bridge", "navbench"; see
+        rlds.STANDARDIZERS) or a `cast_jax.data.rlds.Standardizer` for new data.
       branches: keep only episodes of these branches ("hindsight", "counterfactual", "atomic"; CAST
-        schema only); empty keeps all.
+        schema standardizers only); empty keeps all.
       weight: sampling weight in the mixture (renormalized over sources).
       stats_group: sources with the same group share one set of statistics (default: `name`), e.g.
         the hindsight and counterfactual branches of one dataset.

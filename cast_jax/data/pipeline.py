@@ -62,6 +62,9 @@ class _Source:
             )
         self.split_info = self.builder.info.splits[split_name]  # the whole named split (files, episode count)
         self.unnormalized_dims = tuple(sorted({*self.standardizer.unnormalized_dims, *config.unnormalized_dims}))
+        if spec.branches and not self.standardizer.branched:
+            raise ValueError(f"dataset {spec.display_name!r}: branches {list(spec.branches)} need the CAST schema, but "
+                             f"standardizer {self.standardizer.name!r} reads a layout without branches")
         if spec.atomic_command and self.standardizer.kind != "navigation":
             raise ValueError(f"dataset {spec.display_name!r}: atomic_command needs navigation targets (odometry), "
                              f"but standardizer {self.standardizer.name!r} gives {self.standardizer.kind!r} actions")

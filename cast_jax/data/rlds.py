@@ -12,7 +12,7 @@ A *trajectory* (the output of a standardizer; T steps, K instructions) is a dict
     position        [T, 2] f32   world frame, metres
     yaw             [T] f32      radians
     waypoint_spacing [] f32      metres per step
-  per-step standardizers (manipulation) add:
+  per-step standardizers (manipulation: Bridge, the CAST schema with actions) add:
     action          [T, D] f32   the action taken at each step
 
 New data needs only a `Standardizer`: a function from the raw episode (steps already stacked into
@@ -32,7 +32,7 @@ import tensorflow_datasets as tfds
 
 from cast_jax.data.config import DataSource
 from cast_jax.data.schema import BRANCH_NAMES, Branch
-from cast_jax.errors import InputError
+from cast_jax.errors import ConfigError, InputError
 
 Trajectory = dict[str, tf.Tensor]
 StandardizeFn = Callable[[Mapping[str, Any], DataSource], Trajectory]
@@ -63,6 +63,8 @@ class Standardizer:
       kind: "navigation" (targets from poses) or "per_step" (targets = the next H actions).
       action_dim: D of the targets.
       unnormalized_dims: target dimensions that must never be normalized (e.g. an absolute gripper).
+      branched: the layout is the CAST schema's (`episode_metadata/branch`), so sources can select branches;
+        other layouts hold original episodes only, read as hindsight.
     """
 
     name: str
@@ -70,6 +72,7 @@ class Standardizer:
     kind: Literal["navigation", "per_step"]
     action_dim: int
     unnormalized_dims: tuple[int, ...] = ()
+    branched: bool = False
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -197,10 +200,8 @@ def _branch_id(name: tf.Tensor) -> tf.Tensor:
     return tf.cast(tf.cond(tf.size(hits) > 0, lambda: hits[0], lambda: tf.constant(-1, tf.int64)), tf.int32)
 
 
-def standardize_cast(episode: Mapping[str, Any], source: DataSource) -> Trajectory:
-    """The CAST schema (cast_jax.data.schema): GNM builds, the synthetic world, augmentation outputs."""
+def _cast_common(episode: Mapping[str, Any]) -> Trajectory:
     steps, meta = episode["steps"], episode["episode_metadata"]
-    spacing = meta["waypoint_spacing"] if source.waypoint_spacing is None else tf.constant(source.waypoint_spacing)
     return {
         "image": steps["observation"]["image"],
         "observed": steps["is_observed"],
@@ -208,10 +209,24 @@ def standardize_cast(episode: Mapping[str, Any], source: DataSource) -> Trajecto
         "episode_id": meta["episode_id"],
         "branch_id": _branch_id(meta["branch"]),
         "branch_index": meta["branch_index"],
+    }
+
+
+def standardize_cast(episode: Mapping[str, Any], source: DataSource) -> Trajectory:
+    """The CAST schema (cast_jax.data.schema): GNM builds, the synthetic world, augmentation outputs."""
+    steps, meta = episode["steps"], episode["episode_metadata"]
+    spacing = meta["waypoint_spacing"] if source.waypoint_spacing is None else tf.constant(source.waypoint_spacing)
+    return {
+        **_cast_common(episode),
         "position": tf.cast(steps["observation"]["position"], tf.float32),
         "yaw": tf.cast(tf.reshape(steps["observation"]["yaw"], [-1]), tf.float32),
         "waypoint_spacing": tf.cast(spacing, tf.float32),
     }
+
+
+def standardize_cast_actions(episode: Mapping[str, Any], source: DataSource) -> Trajectory:
+    """The CAST schema with per-step actions (manipulation branches): targets are the stored actions."""
+    return {**_cast_common(episode), "action": tf.cast(episode["steps"]["action"], tf.float32)}
 
 
 def _episode_id(episode: Mapping[str, Any]) -> tf.Tensor:
@@ -249,18 +264,23 @@ def standardize_navbench(episode: Mapping[str, Any], source: DataSource) -> Traj
     return {**_per_step_common(episode, image), "action": tf.cast(episode["steps"]["action"], tf.float32)}
 
 
+# The built-in layouts by the name a DataSource (or config.data.standardize) gives.
 STANDARDIZERS: Mapping[str, Standardizer] = {
-    "cast": Standardizer("cast", standardize_cast, "navigation", 2),
+    "cast": Standardizer("cast", standardize_cast, "navigation", 2, branched=True),
+    "cast_manip": Standardizer("cast_manip", standardize_cast_actions, "per_step", 7, unnormalized_dims=(6,),
+                               branched=True),
     "bridge": Standardizer("bridge", standardize_bridge, "per_step", 7, unnormalized_dims=(6,)),
     "navbench": Standardizer("navbench", standardize_navbench, "per_step", 2),
 }
 
 
-def get_standardizer(spec: str | Standardizer) -> Standardizer:
+def get_standardizer(spec: str | Standardizer, key: str = "DataSource.standardize") -> Standardizer:
+    """The Standardizer `spec` names; an unknown name is a ConfigError naming `key` (where it was set)."""
     if isinstance(spec, Standardizer):
         return spec
     if spec not in STANDARDIZERS:
-        raise ValueError(f"unknown standardizer {spec!r}; built-in: {sorted(STANDARDIZERS)} (or pass a Standardizer)")
+        raise ConfigError(f"{key}={spec!r}: unknown standardizer; expected one of {sorted(STANDARDIZERS)} "
+                          "(or pass a cast_jax.data.rlds.Standardizer)")
     return STANDARDIZERS[spec]
 
 

@@ -17,7 +17,8 @@ from etils import epath
 
 from cast_jax.data.config import DataSource, FrameConfig, Normalization, PipelineConfig, TrajectoryConfig
 from cast_jax.data.pipeline import DataPipeline
-from cast_jax.data.schema import BRANCH_NAMES
+from cast_jax.data.rlds import get_standardizer
+from cast_jax.data.schema import BRANCH_NAMES, Branch
 from cast_jax.errors import ConfigError
 from cast_jax.tasks.base import Batch
 
@@ -46,18 +47,28 @@ def pipeline_config(config: ml_collections.ConfigDict, sources: Sequence[DataSou
 def vla_pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_size: int, image_size: int,
                         horizon: int) -> PipelineConfig:
     """One source per (dataset, branch with weight > 0), in the order of the branch schema (hindsight,
-    counterfactual, atomic), so `dataset_id`s are stable; all branches of a dataset share its statistics."""
+    counterfactual, atomic), so `dataset_id`s are stable; all branches of a dataset share its statistics.
+
+    `config.data.standardize` names the datasets' layout; one without CAST branches (Bridge) holds original
+    episodes only, read as the hindsight branch."""
     d = config.data
     unknown = set(d.branch_weights) - set(BRANCH_NAMES)
     if unknown:
         raise ConfigError(f"config.data.branch_weights: unknown branches {sorted(unknown)}; expected {BRANCH_NAMES}")
+    standardizer = get_standardizer(d.standardize, key="config.data.standardize")
+    branches = BRANCH_NAMES if standardizer.branched else (Branch.HINDSIGHT.label,)
+    absent = [b for b in BRANCH_NAMES if b not in branches and d.branch_weights.get(b, 0.0) > 0]
+    if absent:
+        raise ConfigError(f"config.data.standardize={d.standardize!r} reads episodes without CAST branches, but "
+                          f"config.data.branch_weights gives {absent} a weight > 0: set them to 0")
     sources = []
     for name in [n.strip() for n in d.datasets.split(",") if n.strip()]:
-        for branch in BRANCH_NAMES:
+        for branch in branches:
             weight = d.branch_weights.get(branch, 0.0)
             if weight > 0:
-                sources.append(DataSource(name=name, data_dir=d.data_dir, split=split, branches=(branch,),
-                                          weight=weight, stats_group=name, label=f"{name}/{branch}",
+                sources.append(DataSource(name=name, data_dir=d.data_dir, split=split, standardize=d.standardize,
+                                          branches=(branch,) if standardizer.branched else (), weight=weight,
+                                          stats_group=name, label=f"{name}/{branch}",
                                           allow_short_episodes=branch == "atomic"))
     return pipeline_config(
         config, sources, trajectory=TrajectoryConfig(horizon=horizon, chunk_end=d.chunk_end),
