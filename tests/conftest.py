@@ -1,10 +1,18 @@
-"""Fixtures shared by every test area."""
+"""Fixtures shared by every test area, and the session's one persistent XLA compilation cache."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
+import jax
 import pytest
 
 from cast_jax.tokenizers.training import train_sentencepiece
+
+# Set by the first pytest process of a session; xdist workers and every subprocess a test starts inherit it.
+_CACHE_ENV = "CAST_JAX_TEST_XLA_CACHE"
 
 CORPUS = [
     "move to the blue garbage bin",
@@ -15,6 +23,19 @@ CORPUS = [
     "put the carrot in the pot",
     "move to the left of the pillar",
 ] * 20
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Every process of the session (both workers, each CLI run a test starts) compiles a given program once:
+    the tiny models, train steps and samplers recur across many tests, and compiling them dominates their
+    time on a CPU. The cache lives for one session only, so a run never depends on an earlier one."""
+    if _CACHE_ENV not in os.environ:
+        os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="cast_jax_xla_cache_")
+        config.add_cleanup(lambda: shutil.rmtree(os.environ.pop(_CACHE_ENV), ignore_errors=True))
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_CACHE_ENV]
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 @pytest.fixture(scope="session")

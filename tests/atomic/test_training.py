@@ -10,8 +10,6 @@ from .conftest import tiny_model_config
 
 @pytest.mark.slow
 def test_train_resume_and_load(tmp_path, behaviour_data):
-    import jax
-
     from cast_jax.policies import AtomicPolicy
     from cast_jax.train.loop import train
     from configs.atomic import get_config
@@ -25,9 +23,6 @@ def test_train_resume_and_load(tmp_path, behaviour_data):
     config.batch_size, config.eval.batch_size, config.eval.num_batches = 12, 12, 1
     config.num_steps, config.save_interval, config.eval_interval, config.log_interval = 2, 2, 2, 1
     config.optimizer.warmup_steps = 0
-    # The resumed run compiles the same step and evaluation programs: XLA's persistent cache serves them.
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla_cache"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     config.checkpoint.async_save = False
     first = train(config)
     assert first["step"] == 2 and np.isfinite(first["metrics"]["loss"])

@@ -1,8 +1,8 @@
 """Fixtures for the augmentation tests, made once per session: tiny generated trajectories, a tiny atomic policy
 and one uninterrupted pipeline run over them (the reference that resumed runs must equal byte for byte).
 
-XLA's persistent compilation cache is shared by the session and the pipeline subprocesses it starts, so the
-atomic policy's sampling step is compiled once.
+The session's XLA compilation cache (tests/conftest.py) is shared with the pipeline subprocesses it starts, so
+the atomic policy's sampling step is compiled once.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import json
 import os
 from pathlib import Path
 
-import jax
 import pytest
 
 from cast_jax import cli
@@ -31,14 +30,6 @@ def trajectories(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
 
 
 @pytest.fixture(scope="session")
-def xla_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("augment_xla_cache")
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return path
-
-
-@pytest.fixture(scope="session")
 def src(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Four 32-pixel generated trajectories of 30-50 frames (GNM layout plus scene.json)."""
     root = tmp_path_factory.mktemp("augment_src") / "data"
@@ -47,7 +38,7 @@ def src(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def atomic_run(tmp_path_factory: pytest.TempPathFactory, xla_cache: Path) -> str:
+def atomic_run(tmp_path_factory: pytest.TempPathFactory) -> str:
     from tests.augment.test_pipeline import _tiny_atomic_run
 
     return _tiny_atomic_run(tmp_path_factory.mktemp("augment_atomic"))
@@ -66,9 +57,8 @@ def augmented(src: Path, atomic_run: str, tmp_path_factory: pytest.TempPathFacto
     return out
 
 
-def subprocess_env(xla_cache: Path) -> dict[str, str]:
-    return {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(xla_cache),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "PYTHONPATH": str(REPO)}
+def subprocess_env() -> dict[str, str]:
+    return {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
 
 
 def digest(folder: Path) -> dict[str, str]:

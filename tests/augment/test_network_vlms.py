@@ -213,12 +213,12 @@ def test_gemini_online_with_30_percent_faults(src: Path, oracle_run: tuple[dict,
 
 @pytest.mark.slow
 def test_gemini_batch_killed_while_polling_resumes_the_same_job(
-        src: Path, oracle_run: tuple[dict, Path], xla_cache: Path, tmp_path: Path,
+        src: Path, oracle_run: tuple[dict, Path], tmp_path: Path,
         capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
     table, reference = oracle_run
     monkeypatch.setenv("GEMINI_API_KEY", SECRET)
     batch = ["--config.vlm.mode=batch", "--config.vlm.poll_s=0.3", "--config.vlm.batch_size=1000"]
-    env = {**subprocess_env(xla_cache), "GEMINI_API_KEY": SECRET}
+    env = {**subprocess_env(), "GEMINI_API_KEY": SECRET}
     uninterrupted = FakeVLM(table, rate=0.3, seed=3, faults=("truncated", "schema", "executed", "500"))
     with gemini_server(uninterrupted) as url:
         assert cli.run(main, gemini_args(src, tmp_path / "whole", url, *batch)) == 0, capsys.readouterr().err
@@ -251,7 +251,7 @@ def test_gemini_batch_killed_while_polling_resumes_the_same_job(
 
 @pytest.mark.slow
 def test_openai_killed_mid_stage_resumes_without_paying_twice(
-        src: Path, oracle_run: tuple[dict, Path], xla_cache: Path, tmp_path: Path,
+        src: Path, oracle_run: tuple[dict, Path], tmp_path: Path,
         capsys: pytest.CaptureFixture) -> None:
     table, reference = oracle_run
     # The server holds requests after 20 answers, so the kill comes with every sent answer stored and the
@@ -265,7 +265,7 @@ def test_openai_killed_mid_stage_resumes_without_paying_twice(
 
     with openai_server(state) as url:
         process = subprocess.Popen([sys.executable, "-m", "cast_jax.augment", *openai_args(src, out, url)], cwd=REPO,
-                                   env=subprocess_env(xla_cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                   env=subprocess_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 120
         while not 20 <= sum(state.successes.values()) <= stored() and time.monotonic() < deadline:  # inside describe
             time.sleep(0.01)

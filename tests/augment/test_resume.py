@@ -56,13 +56,13 @@ def _wait_until_stopped(process: subprocess.Popen, log: Path, timeout: float = 1
 @pytest.mark.slow
 @pytest.mark.parametrize("point", POINTS)
 def test_killed_during_a_stage_resumes_to_the_same_bytes(point: str, src: Path, atomic_run: str, augmented: Path,
-                                                         xla_cache: Path, tmp_path: Path,
+                                                         tmp_path: Path,
                                                          capsys: pytest.CaptureFixture) -> None:
     out, log = tmp_path / "out", tmp_path / "killed.log"
     args = augment_args(src, out, atomic_run, BATCH)
     with log.open("wb") as f:
         process = subprocess.Popen([sys.executable, "-m", "tests.augment.interrupt", point, *args], cwd=REPO,
-                                   env=subprocess_env(xla_cache), stdout=f, stderr=subprocess.STDOUT)
+                                   env=subprocess_env(), stdout=f, stderr=subprocess.STDOUT)
     _wait_until_stopped(process, log)
     done = {stage: _finished_lines(out / "rows" / f"{stage}.jsonl") for stage in STAGES}
     answered = _answers(out)

@@ -59,7 +59,7 @@ def _train(config: ml_collections.ConfigDict) -> dict:
         manager.close()
 
 
-def test_nav_tiny_reads_and_weights_every_branch(augmented: Path, xla_cache: Path, tmp_path: Path) -> None:
+def test_nav_tiny_reads_and_weights_every_branch(augmented: Path, tmp_path: Path) -> None:
     config = _config(augmented, tmp_path)
     names, probabilities, counts = _branch_counts(config)
     assert names == [f"{DATASET}/{branch}" for branch in BRANCH_NAMES]
@@ -76,8 +76,7 @@ def test_nav_tiny_reads_and_weights_every_branch(augmented: Path, xla_cache: Pat
     assert sorted(frames) == sorted(names) and all(v > 0 for v in frames.values()), frames
 
 
-def test_nav_standard_mixture_reads_the_hindsight_branch_alone(augmented: Path, xla_cache: Path,
-                                                               tmp_path: Path) -> None:
+def test_nav_standard_mixture_reads_the_hindsight_branch_alone(augmented: Path, tmp_path: Path) -> None:
     config = _config(augmented, tmp_path, "standard")
     names, probabilities, counts = _branch_counts(config)
     assert names == [f"{DATASET}/hindsight"] and probabilities.tolist() == [1.0]

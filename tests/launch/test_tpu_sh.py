@@ -29,9 +29,7 @@ def walkthrough() -> str:
 
 def fake_shell(script: str, root: Path, timeout: float = 500, **env: str) -> subprocess.CompletedProcess:
     """`script` in bash after sourcing tests/launch/fake_env.sh (as the README says), from the repository."""
-    full = {**os.environ, "FAKE_GCLOUD_ROOT": str(root / "gcloud"), "TPU_LOGS_DIR": str(root / "logs"),
-            "JAX_COMPILATION_CACHE_DIR": str(root.parent / "xla_cache"),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", **env}
+    full = {**os.environ, "FAKE_GCLOUD_ROOT": str(root / "gcloud"), "TPU_LOGS_DIR": str(root / "logs"), **env}
     return subprocess.run(["bash", "-c", f"set -euo pipefail\nsource tests/launch/fake_env.sh\n{script}"], cwd=REPO,
                           env=full, capture_output=True, text=True, timeout=timeout)
 

@@ -17,21 +17,13 @@ INSTRUCTIONS = ["turn left", "go forward", "stop", "move to the red chair", "tur
 
 
 @pytest.fixture(scope="session")
-def serve_dirs(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("serve")
-    dirs = {"cache": root / "cache", "xla": root / "xla_cache"}
-    jax.config.update("jax_compilation_cache_dir", str(dirs["xla"]))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return dirs
-
-
-@pytest.fixture(scope="session")
-def vla_run(serve_dirs, tmp_path_factory) -> Path:
+def vla_run(tmp_path_factory) -> Path:
     """A nav:tiny run of a few steps (trained in this process); its workdir."""
     from cast_jax.train import loop
 
-    workdir = tmp_path_factory.mktemp("vla") / "run"
-    config = tiny_config(workdir, serve_dirs["cache"], num_steps=RUN_STEPS, save_interval=RUN_STEPS,
+    root = tmp_path_factory.mktemp("vla")
+    workdir = root / "run"
+    config = tiny_config(workdir, root / "cache", num_steps=RUN_STEPS, save_interval=RUN_STEPS,
                          eval_interval=0, **{"optimizer.warmup_steps": 0, "metrics.tensorboard": False,
                                                             "checkpoint.async_save": False})
     assert loop.train(config)["step"] == RUN_STEPS
@@ -50,7 +42,7 @@ def vla_policy(vla_run):
 
 
 @pytest.fixture(scope="session")
-def atomic_policy(serve_dirs):
+def atomic_policy():
     """A random-init tiny atomic policy (2 context frames of 32 px)."""
     from cast_jax.data.config import Normalization
     from cast_jax.data.normalization import ActionNormalization

@@ -17,7 +17,7 @@ from tests.train.conftest import REPO, subprocess_env
 
 
 def test_a_non_loopback_bind_without_a_token_is_refused(tmp_path, monkeypatch):
-    env = {k: v for k, v in subprocess_env({"xla": tmp_path}).items() if k != "CAST_JAX_SERVE_TOKEN"}
+    env = {k: v for k, v in subprocess_env().items() if k != "CAST_JAX_SERVE_TOKEN"}
     out = subprocess.run([sys.executable, "-m", "cast_jax.serve", f"--workdir={tmp_path}", "--host=0.0.0.0"],
                          cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "needs an auth token" in out.stderr, out.stderr
@@ -29,8 +29,8 @@ def test_a_non_loopback_bind_without_a_token_is_refused(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_sigterm_drains_in_flight_requests(vla_run, vla_policy, serve_dirs, tmp_path):
-    env = subprocess_env(serve_dirs)
+def test_sigterm_drains_in_flight_requests(vla_run, vla_policy, tmp_path):
+    env = subprocess_env()
     log = tmp_path / "serve.log"
     with open(log, "w") as out:
         proc = subprocess.Popen([sys.executable, "-m", "cast_jax.serve", f"--workdir={vla_run}", "--port=0",

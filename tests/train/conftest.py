@@ -1,8 +1,8 @@
 """Fixtures for the trainer tests: the tiny config, a subprocess runner, and one shared reference run.
 
-Every run is `nav:tiny` (a few-thousand-parameter PaliGemma on the generated stream). XLA's persistent
-compilation cache is shared by all runs of the session, so the many processes that compile the same step
-compile it once.
+Every run is `nav:tiny` (a few-thousand-parameter PaliGemma on the generated stream). The runs share the
+session's XLA compilation cache (tests/conftest.py), so the many processes that compile the same step compile it
+once.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jax
 import pytest
 
 from cast_jax.train import config_loading, loop, metrics
@@ -23,11 +22,7 @@ REFERENCE_STEPS = 30
 
 @pytest.fixture(scope="session")
 def session_dirs(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("train")
-    dirs = {"cache": root / "cache", "xla": root / "xla_cache"}
-    jax.config.update("jax_compilation_cache_dir", str(dirs["xla"]))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return dirs
+    return {"cache": tmp_path_factory.mktemp("train") / "cache"}
 
 
 def tiny_overrides(workdir: Path, cache: Path, **extra) -> list[tuple[str, str]]:
@@ -47,16 +42,10 @@ def cli_args(workdir: Path, cache: Path, **extra) -> list[str]:
     return ["--config=nav:tiny"] + [f"--config.{k}={v}" for k, v in tiny_overrides(workdir, cache, **extra)]
 
 
-def subprocess_env(session_dirs: dict[str, Path], devices: int = 1) -> dict[str, str]:
-    env = dict(os.environ)
-    env.update({
-        "JAX_PLATFORMS": "cpu",
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
-        "JAX_COMPILATION_CACHE_DIR": str(session_dirs["xla"]),
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-        "PYTHONPATH": str(REPO),
-    })
-    return env
+def subprocess_env(*, devices: int = 1) -> dict[str, str]:
+    """The environment (the XLA cache included) for a CPU run on `devices` host devices."""
+    return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
+            "PYTHONPATH": str(REPO)}
 
 
 def start_train(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:

@@ -14,13 +14,13 @@ from .conftest import REPO, subprocess_env
 pytestmark = pytest.mark.slow
 
 
-def test_demo_runs_end_to_end(session_dirs, tmp_path):
+def test_demo_runs_end_to_end(tmp_path):
     args = [sys.executable, "-m", "cast_jax.demo", f"--workdir={tmp_path / 'run'}", "--trials=1",
             f"--config.cache_dir={tmp_path / 'cache'}", "--config.demo.num_trajectories=4",
             "--config.demo.atomic_steps=2", "--config.num_steps=10",
             "--config.optimizer.warmup_steps=2", "--config.eval_interval=0", "--config.save_interval=10",
             "--config.data.shuffle_buffer=64"]
-    out = subprocess.run(args, cwd=REPO, env=subprocess_env(session_dirs), capture_output=True, text=True,
+    out = subprocess.run(args, cwd=REPO, env=subprocess_env(), capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "augmented with the oracle" in out.stdout and "] done; results in" in out.stdout

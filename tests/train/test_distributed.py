@@ -21,7 +21,7 @@ def _assert_close(curve: dict[int, float], reference: dict[int, float], steps) -
 def test_8_devices_match_1_and_resume_onto_another_mesh(reference_run, session_dirs, tmp_path):
     workdir, log = tmp_path / "run", tmp_path / "log.txt"
     args = cli_args(workdir, session_dirs["cache"], **{"mesh.data": 2, "mesh.fsdp": 4})
-    assert run_train(args, subprocess_env(session_dirs, devices=8), log) == 0, log.read_text()[-3000:]
+    assert run_train(args, subprocess_env(devices=8), log) == 0, log.read_text()[-3000:]
     assert "mesh {'data': 2, 'fsdp': 4} over 8 devices" in log.read_text()
     reference = losses(reference_run)
     _assert_close(losses(workdir), reference, range(1, STEPS + 1))
@@ -29,7 +29,7 @@ def test_8_devices_match_1_and_resume_onto_another_mesh(reference_run, session_d
     for later in (25, 30):
         shutil.rmtree(workdir / "checkpoints" / str(later))
     args = cli_args(workdir, session_dirs["cache"])
-    assert run_train(args, subprocess_env(session_dirs, devices=1), log) == 0, log.read_text()[-3000:]
+    assert run_train(args, subprocess_env(devices=1), log) == 0, log.read_text()[-3000:]
     assert f"resumed {workdir} from step 20" in log.read_text()
     _assert_close(losses(workdir), reference, range(1, STEPS + 1))
 
@@ -45,7 +45,7 @@ def test_2_processes_match_1(reference_run, session_dirs, tmp_path):
     args = cli_args(workdir, session_dirs["cache"], **{"mesh.data": 2, "mesh.fsdp": 2})
     address = f"127.0.0.1:{_free_port()}"
     procs = [start_train([*args, f"--coordinator_address={address}", "--num_processes=2", f"--process_id={i}"],
-                         subprocess_env(session_dirs, devices=2), tmp_path / f"log{i}.txt") for i in range(2)]
+                         subprocess_env(devices=2), tmp_path / f"log{i}.txt") for i in range(2)]
     try:
         codes = [p.wait(timeout=400) for p in procs]
     finally:

@@ -25,7 +25,7 @@ def _free_port() -> int:
 def _start_pair(args: list[str], session_dirs, tmp_path: Path, tag: str):
     address = f"127.0.0.1:{_free_port()}"
     return [start_train([*args, f"--coordinator_address={address}", "--num_processes=2", f"--process_id={i}"],
-                        subprocess_env(session_dirs, devices=2), tmp_path / f"{tag}{i}.txt") for i in range(2)]
+                        subprocess_env(devices=2), tmp_path / f"{tag}{i}.txt") for i in range(2)]
 
 
 def _wait_all(procs, timeout: float = 400) -> list[int]:

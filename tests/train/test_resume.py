@@ -36,7 +36,7 @@ def _latest_step(workdir: Path, session_dirs) -> int | None:
 
 
 def test_kill_9_then_rerun_continues_exactly(reference_run, session_dirs, tmp_path):
-    workdir, env, log = tmp_path / "run", subprocess_env(session_dirs), tmp_path / "log.txt"
+    workdir, env, log = tmp_path / "run", subprocess_env(), tmp_path / "log.txt"
     args = cli_args(workdir, session_dirs["cache"])
     proc = start_train(args, env, log)
     _wait_for_step(workdir, 13, proc)
@@ -52,7 +52,7 @@ def test_kill_9_then_rerun_continues_exactly(reference_run, session_dirs, tmp_pa
 
 
 def test_sigterm_saves_a_complete_checkpoint_and_exits(reference_run, session_dirs, tmp_path):
-    workdir, env, log = tmp_path / "run", subprocess_env(session_dirs), tmp_path / "log.txt"
+    workdir, env, log = tmp_path / "run", subprocess_env(), tmp_path / "log.txt"
     args = cli_args(workdir, session_dirs["cache"])
     proc = start_train(args, env, log)
     _wait_for_step(workdir, 7, proc)
