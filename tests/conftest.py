@@ -39,6 +39,15 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 @pytest.fixture(scope="session")
+def atomic_run(tmp_path_factory) -> str:
+    """The workdir of the tiny atomic policy of tests/atomic trained for one step, made once per session for
+    every test that draws from a trained atomic policy (read it, do not write into it)."""
+    from tests.atomic.conftest import train_tiny_run
+
+    return train_tiny_run(tmp_path_factory.mktemp("atomic_run"))
+
+
+@pytest.fixture(scope="session")
 def spm_model_path(tmp_path_factory) -> str:
     """A tiny sentencepiece model with PaliGemma's special ids, trained on the spot."""
     return str(train_sentencepiece(CORPUS, tmp_path_factory.mktemp("spm") / "tiny.model", vocab_size=300))

@@ -1,6 +1,9 @@
-"""Fixtures of the atomic-policy tests: a tiny model config, its parameters and a small RLDS dataset."""
+"""Fixtures of the atomic-policy tests: a tiny model config, its parameters, a small RLDS dataset, and the one-step
+training run of that model every test area shares (tests/conftest.py: `atomic_run`)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -80,6 +83,26 @@ def write_behaviour_dataset(root, seed: int = 0) -> str:
             for name, positions, yaws in episodes]
     schema.write_episodes(root, "behaviours", splits)
     return str(root)
+
+
+def train_tiny_run(root: Path) -> str:
+    """Trains the tiny atomic policy of tests/atomic for one step (no evaluation) and returns its workdir."""
+    from cast_jax.train.loop import train
+    from configs.atomic import get_config
+
+    config = get_config("tiny")
+    small = tiny_model_config().to_dict()
+    config.model.update({k: tuple(v) if isinstance(v, list) else v for k, v in small.items() if k in config.model})
+    config.data.source, config.data.name = "rlds", "behaviours"
+    config.data.data_dir = write_behaviour_dataset(root / "tfds")
+    config.data.shuffle_buffer, config.data.num_threads = 200, 1
+    config.workdir, config.cache_dir = str(root / "run"), str(root / "cache")
+    config.batch_size, config.eval.batch_size, config.eval.num_batches = 12, 12, 1
+    config.num_steps, config.save_interval, config.eval_interval, config.log_interval = 1, 1, 0, 1
+    config.optimizer.warmup_steps = 0
+    config.checkpoint.async_save = False
+    train(config)
+    return config.workdir
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,6 @@
-"""Fixtures for the augmentation tests, made once per session: tiny generated trajectories, a tiny atomic policy
-and one uninterrupted pipeline run over them (the reference that resumed runs must equal byte for byte).
+"""Fixtures for the augmentation tests, made once per session: tiny generated trajectories and one uninterrupted
+pipeline run over them with the session's tiny atomic policy (`atomic_run`, tests/conftest.py), the reference
+that resumed runs must equal byte for byte.
 
 The session's XLA compilation cache (tests/conftest.py) is shared with the pipeline subprocesses it starts, so
 the atomic policy's sampling step is compiled once.
@@ -35,13 +36,6 @@ def src(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("augment_src") / "data"
     generate(root, num_trajectories=4, seed=11, image_size=32, min_frames=30, max_frames=50, progress=False)
     return root
-
-
-@pytest.fixture(scope="session")
-def atomic_run(tmp_path_factory: pytest.TempPathFactory) -> str:
-    from tests.augment.test_pipeline import _tiny_atomic_run
-
-    return _tiny_atomic_run(tmp_path_factory.mktemp("augment_atomic"))
 
 
 def augment_args(src: Path, out: Path, policy: str | Path, *extra: str) -> list[str]:

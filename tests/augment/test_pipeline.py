@@ -21,27 +21,6 @@ from .conftest import digest as _digest
 from .conftest import rows as _rows
 
 
-def _tiny_atomic_run(root: Path) -> str:
-    """Trains the tiny atomic policy of tests/atomic for one step (no evaluation) and returns its workdir."""
-    from cast_jax.train.loop import train
-    from configs.atomic import get_config
-    from tests.atomic.conftest import tiny_model_config, write_behaviour_dataset
-
-    config = get_config("tiny")
-    small = tiny_model_config().to_dict()
-    config.model.update({k: tuple(v) if isinstance(v, list) else v for k, v in small.items() if k in config.model})
-    config.data.source, config.data.name = "rlds", "behaviours"
-    config.data.data_dir = write_behaviour_dataset(root / "tfds")
-    config.data.shuffle_buffer, config.data.num_threads = 200, 1
-    config.workdir, config.cache_dir = str(root / "run"), str(root / "cache")
-    config.batch_size, config.eval.batch_size, config.eval.num_batches = 12, 12, 1
-    config.num_steps, config.save_interval, config.eval_interval, config.log_interval = 1, 1, 0, 1
-    config.optimizer.warmup_steps = 0
-    config.checkpoint.async_save = False
-    train(config)
-    return config.workdir
-
-
 def _read_back(out: Path) -> list[dict]:
     import tensorflow_datasets as tfds
 

@@ -94,14 +94,6 @@ def test_episode_samples_split_the_weight_over_the_instructions() -> None:
 # -- the report of a pipeline run ------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def report_policy(tmp_path_factory: pytest.TempPathFactory) -> str:
-    """A tiny atomic-policy run of its own (this file relies on no shared fixture but `trajectories`)."""
-    from tests.augment.test_pipeline import _tiny_atomic_run
-
-    return _tiny_atomic_run(tmp_path_factory.mktemp("report_atomic"))
-
-
 def _args(src: Path, out: Path, policy: str) -> list[str]:
     return ["--config=augment:tiny", f"--config.src={src}", f"--config.out={out}", "--config.vlm.backend=oracle",
             f"--config.atomic_policy={policy}"]
@@ -114,11 +106,11 @@ def _report_files(out: Path) -> dict[str, str]:
 
 @pytest.mark.slow
 def test_report_has_the_bound_and_pictures_and_is_rewritten_to_the_same_bytes(
-        trajectories: list[Path], report_policy: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        trajectories: list[Path], atomic_run: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from PIL import Image
 
     src, out = trajectories[0].parents[1], tmp_path / "out"
-    assert cli.run(main, _args(src, out, report_policy)) == 0, capsys.readouterr().err
+    assert cli.run(main, _args(src, out, atomic_run)) == 0, capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
     assert list(report["information"]) == ["before", "after", "after_branch_frames_only"]
     before, after = report["information"]["before"], report["information"]["after"]
@@ -146,7 +138,7 @@ def test_report_has_the_bound_and_pictures_and_is_rewritten_to_the_same_bytes(
     first = _report_files(out)
     for name in first:
         (out / name).unlink()  # the rerun must write them again, not find them
-    assert cli.run(main, _args(src, out, report_policy)) == 0, capsys.readouterr().err
+    assert cli.run(main, _args(src, out, atomic_run)) == 0, capsys.readouterr().err
     assert _report_files(out) == first
 
 

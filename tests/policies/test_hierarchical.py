@@ -125,13 +125,6 @@ def test_a_single_frame_atomic_policy_gets_one_frame():
     assert atomic.calls[0][0].shape == (1, 1, 16, 16, 3) and atomic.calls[0][3].tolist() == [[True]]
 
 
-@pytest.fixture(scope="module")
-def atomic_run(tmp_path_factory) -> str:
-    from tests.augment.test_pipeline import _tiny_atomic_run
-
-    return _tiny_atomic_run(tmp_path_factory.mktemp("hierarchical_atomic"))
-
-
 def test_the_benchmark_runs_end_to_end_with_a_trained_atomic_policy(atomic_run):
     policy = HierarchicalPolicy.load(atomic_run)
     assert policy.context == policy.atomic.config.context == 2
