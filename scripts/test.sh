@@ -4,4 +4,5 @@ source "$(dirname "$0")/env.sh" dev,parity,vlm
 # openpi's client, for the compatibility test only: it pins numpy < 2, so it is installed without its dependencies.
 pip install -q --no-deps openpi-client==0.1.2
 ruff check .
-python -m pytest -n 2 "$@"
+# worksteal: a worker that runs out takes half of the other's queue, so both finish together.
+python -m pytest -n 2 --dist worksteal "$@"

@@ -38,6 +38,14 @@ def pytest_configure(config: pytest.Config) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Modules holding end-to-end (slow) tests run first, each kept whole (its module fixtures are made once):
+    the last tests the xdist workers take are then short ones, and the two workers finish together instead of
+    one running a minutes-long test alone at the end."""
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow)  # stable: collection order within each part
+
+
 @pytest.fixture(scope="session")
 def atomic_run(tmp_path_factory) -> str:
     """The workdir of the tiny atomic policy of tests/atomic trained for one step, made once per session for
