@@ -103,8 +103,9 @@ def tagged_episode(
     return schema.hindsight_episode(episode_id, dataset_name, images, positions, yaws, instructions, step)
 
 
-def bridge_features(image_size: tuple[int, int] = (32, 32)):
-    """The step/episode layout of the Bridge dataset as published in Open X-Embodiment (bridge_dataset)."""
+def bridge_features(image_size: tuple[int, int] = (32, 32), action_dim: int = 7):
+    """The step/episode layout of the Bridge dataset as published in Open X-Embodiment (bridge_dataset);
+    another `action_dim` makes a malformed copy (for bad-input tests)."""
     import tensorflow_datasets as tfds
 
     image = tfds.features.Image(shape=(*image_size, 3), dtype=np.uint8, encoding_format="jpeg")
@@ -119,7 +120,7 @@ def bridge_features(image_size: tuple[int, int] = (32, 32)):
                             "state": tfds.features.Tensor(shape=(7,), dtype=np.float32),
                         }
                     ),
-                    "action": tfds.features.Tensor(shape=(7,), dtype=np.float32),
+                    "action": tfds.features.Tensor(shape=(action_dim,), dtype=np.float32),
                     "language_instruction": tfds.features.Text(),
                     "reward": tfds.features.Scalar(dtype=np.float32),
                     "discount": tfds.features.Scalar(dtype=np.float32),
@@ -160,7 +161,7 @@ def bridge_episode(tag: int, actions: np.ndarray, instruction: str, image_size: 
 
 def write_bridge_dataset(
     data_dir: str | Path, episodes: Sequence[dict], *, name: str = "bridge_dataset",
-    image_size: tuple[int, int] = (32, 32),
+    image_size: tuple[int, int] = (32, 32), action_dim: int = 7,
 ) -> Path:
     """Writes Bridge-format episodes (see `bridge_episode`) as an RLDS dataset; returns its directory."""
     import tensorflow_datasets as tfds
@@ -168,7 +169,7 @@ def write_bridge_dataset(
     builder = tfds.dataset_builders.store_as_tfds_dataset(
         name=name,
         version="1.0.0",
-        features=bridge_features(image_size),
+        features=bridge_features(image_size, action_dim),
         split_datasets={"train": [(f"ep{i}", ep) for i, ep in enumerate(episodes)]},
         data_dir=str(data_dir),
     )
