@@ -1,12 +1,14 @@
 """The CAST branch schema: one RLDS episode layout for original, counterfactual and atomic data.
 
-Every stage that writes navigation episodes (the GNM builder, the synthetic world, the augmentation
-pipeline) goes through `Episode` and `write_episodes`, so the readers in this package see one layout::
+Every stage that writes episodes (the GNM builder, the synthetic world, the augmentation pipeline) goes
+through `Episode` and `write_episodes`, so the readers in this package see one layout::
 
     steps[i]:
       observation/image     bytes    encoded JPEG/PNG of frame i; b"" where is_observed[i] is False
-      observation/position  [2] f32  world-frame position (metres)
-      observation/yaw       f32      world-frame heading (radians)
+      observation/position  [2] f32  world-frame position (metres; manipulation: the end effector's x, y)
+      observation/yaw       f32      world-frame heading (radians; manipulation: the end effector's yaw)
+      action                [D] f32  only in datasets written with `action_dim` (manipulation): the action
+                                     taken at step i (Bridge: 7-D deltas + gripper)
       is_observed           bool     True where frame i has a real camera observation
       is_first, is_last, is_terminal bool  (RLDS conventions)
     episode_metadata:
@@ -19,7 +21,8 @@ pipeline) goes through `Episode` and `write_episodes`, so the readers in this pa
       source_episode_id     str      episode this one was cut from ("" for originals)
       source_start          i32      index in the source episode of this episode's step 0
       branch_index          i32      local index of the branch frame b (counterfactual), else -1
-      atomic_command        str      the counterfactual's / segment's atomic command, else ""
+      atomic_command        str      the counterfactual's / segment's atomic command, else "" (navigation:
+                                     one of ATOMIC_COMMANDS; manipulation: a subtask or move label)
       counterfactual_index  i32      which counterfactual of that branch frame, else -1
 
 Branches:
@@ -31,6 +34,9 @@ Branches:
     b; steps after b have is_observed False and no image. One instruction.
   * atomic: a segment of an original episode (observed, with the same optional future tail); its only
     instruction is the atomic label.
+  * a manipulation counterfactual (per-step actions, non-chunked): the original prefix up to and including
+    the branch frame b, whose last action, at b, is the atomic policy's; every step observed, one
+    instruction. Its actions before b are the recorded ones.
 
 There are no placeholder images and no zero-delta tricks: a reader decides which frames train from
 `is_observed` and `branch_index` alone (see `cast_jax.data.trajectory.train_frame_mask`).
@@ -49,7 +55,8 @@ import numpy as np
 
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
 
-SCHEMA_VERSION = "1.0.0"
+# 1.1.0: optional per-step `action` (manipulation); a dataset without it is a 1.0.0 one and reads as before.
+SCHEMA_VERSION = "1.1.0"
 
 
 class Branch(enum.IntEnum):
@@ -76,10 +83,12 @@ class Branch(enum.IntEnum):
 BRANCH_NAMES: tuple[str, ...] = tuple(b.label for b in Branch)
 
 
-def episode_features():
-    """The tfds FeaturesDict of the schema above (imported lazily: writers of numpy data need no TF)."""
+def episode_features(action_dim: int | None = None):
+    """The tfds FeaturesDict of the schema above (imported lazily: writers of numpy data need no TF); with
+    `action_dim`, steps carry their [action_dim] action."""
     import tensorflow_datasets as tfds
 
+    actions = {} if action_dim is None else {"action": tfds.features.Tensor(shape=(action_dim,), dtype=np.float32)}
     step = tfds.features.FeaturesDict(
         {
             "observation": tfds.features.FeaturesDict(
@@ -91,6 +100,7 @@ def episode_features():
                     "yaw": tfds.features.Tensor(shape=(), dtype=np.float32),
                 }
             ),
+            **actions,
             "is_observed": tfds.features.Tensor(shape=(), dtype=np.bool_),
             "is_first": tfds.features.Tensor(shape=(), dtype=np.bool_),
             "is_last": tfds.features.Tensor(shape=(), dtype=np.bool_),
@@ -133,13 +143,14 @@ def encode_image(image: np.ndarray, fmt: str = "jpeg", quality: int = 95) -> byt
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Episode:
-    """One navigation episode of the CAST schema, validated on construction.
+    """One episode of the CAST schema, validated on construction.
 
     Attributes (N = number of steps):
       images: N encoded images; b"" exactly where `observed` is False.
       positions: [N, 2] world-frame positions (metres).
       yaws: [N] world-frame headings (radians).
       observed: [N] bool.
+      actions: [N, D] float32 per-step actions (manipulation), or None (navigation: targets come from poses).
       Other fields: see the module docstring.
     """
 
@@ -158,6 +169,7 @@ class Episode:
     branch_index: int = -1
     atomic_command: str = ""
     counterfactual_index: int = -1
+    actions: np.ndarray | None = None
 
     def __post_init__(self):
         where = f"dataset {self.dataset_name!r}, episode {self.episode_id!r}"
@@ -188,7 +200,16 @@ class Episode:
                 raise ValueError(f"{where}, field image: step {i} is {state}")
         if not self.waypoint_spacing > 0:
             raise ValueError(f"{where}, field waypoint_spacing: must be > 0, got {self.waypoint_spacing}")
-        if self.atomic_command and self.atomic_command not in ATOMIC_COMMANDS:
+        if self.actions is not None:
+            actions = np.asarray(self.actions, np.float32)
+            object.__setattr__(self, "actions", actions)
+            if actions.ndim != 2 or actions.shape[0] != n or actions.shape[1] < 1:
+                raise ValueError(f"{where}, field action: shape {actions.shape}, expected ({n}, D) for {n} images")
+            bad = np.flatnonzero(~np.isfinite(actions).all(-1))
+            if bad.size:
+                raise ValueError(f"{where}, field action: NaN or inf at steps {bad[:10].tolist()}")
+        # Navigation's atomic commands are a fixed set; manipulation's are subtask and move labels.
+        elif self.atomic_command and self.atomic_command not in ATOMIC_COMMANDS:
             raise ValueError(f"{where}, field atomic_command: {self.atomic_command!r} is not one of {ATOMIC_COMMANDS}")
         if self.branch is Branch.COUNTERFACTUAL:
             b = self.branch_index
@@ -221,6 +242,7 @@ class Episode:
                     "position": self.positions[i].astype(np.float32),
                     "yaw": np.float32(self.yaws[i]),
                 },
+                **({} if self.actions is None else {"action": self.actions[i]}),
                 "is_observed": bool(self.observed[i]),
                 "is_first": i == 0,
                 "is_last": i == n - 1,
@@ -259,9 +281,11 @@ def hindsight_episode(
     source_start: int = 0,
     future_positions: np.ndarray | None = None,
     future_yaws: np.ndarray | None = None,
+    actions: np.ndarray | None = None,
 ) -> Episode:
     """Original frames (all observed) with a (possibly empty) list of instructions; `future_positions` [F, 2]
-    and `future_yaws` [F] are the source's poses after the last frame, kept as unobserved steps."""
+    and `future_yaws` [F] are the source's poses after the last frame, kept as unobserved steps; `actions`
+    [N + F, D] the per-step actions of a manipulation episode."""
     future_positions = np.zeros((0, 2)) if future_positions is None else np.asarray(future_positions, np.float64)
     future_yaws = np.zeros(0) if future_yaws is None else np.asarray(future_yaws, np.float64).reshape(-1)
     n, f = len(images), len(future_positions)
@@ -278,6 +302,7 @@ def hindsight_episode(
         file_path=file_path,
         source_episode_id=source_episode_id,
         source_start=source_start,
+        actions=actions,
     )
 
 
@@ -314,6 +339,8 @@ def counterfactual_episode(
         branch frame matters for training targets, and that one comes from the source).
     """
     where = f"dataset {source.dataset_name!r}, episode {source.episode_id!r}"
+    if source.actions is not None:
+        raise ValueError(f"{where}: an episode with per-step actions branches with manipulation_counterfactual")
     if not source.observed.all():
         raise ValueError(f"{where}: counterfactuals branch off fully observed episodes")
     if not 0 <= start <= branch_frame < len(source):
@@ -354,6 +381,53 @@ def counterfactual_episode(
     )
 
 
+def manipulation_counterfactual(
+    source: Episode,
+    *,
+    start: int,
+    branch_frame: int,
+    action: np.ndarray,
+    instruction: str,
+    atomic_command: str,
+    counterfactual_index: int,
+    episode_id: str | None = None,
+) -> Episode:
+    """The prefix `source[start : branch_frame + 1]` whose action at the branch frame is `action` [D], the
+    atomic policy's (non-chunked) action for `atomic_command`, labeled with the counterfactual `instruction`.
+
+    `source` is a fully observed episode with per-step actions; the prefix keeps its recorded actions before
+    the branch frame, so `counterfactual_label_frames` decides which of them also train on the new label.
+    """
+    where = f"dataset {source.dataset_name!r}, episode {source.episode_id!r}"
+    if source.actions is None or not source.observed.all():
+        raise ValueError(f"{where}: manipulation counterfactuals branch off fully observed episodes with actions")
+    if not 0 <= start <= branch_frame < len(source):
+        raise ValueError(f"{where}: need 0 <= start <= branch_frame < {len(source)}, got {start}, {branch_frame}")
+    action = np.asarray(action, np.float32)
+    if action.shape != source.actions.shape[1:]:
+        raise ValueError(f"{where}, field action: the counterfactual action has shape {action.shape}, expected "
+                         f"{source.actions.shape[1:]}")
+    prefix = slice(start, branch_frame + 1)
+    return Episode(
+        episode_id=episode_id or f"{source.episode_id}/cf{start}-{branch_frame}-{counterfactual_index}",
+        dataset_name=source.dataset_name,
+        branch=Branch.COUNTERFACTUAL,
+        images=list(source.images[prefix]),
+        positions=source.positions[prefix],
+        yaws=source.yaws[prefix],
+        observed=np.ones(branch_frame + 1 - start, bool),
+        instructions=(instruction,),
+        waypoint_spacing=source.waypoint_spacing,
+        file_path=source.file_path,
+        source_episode_id=source.episode_id,
+        source_start=source.source_start + start,
+        branch_index=branch_frame - start,
+        atomic_command=atomic_command,
+        counterfactual_index=counterfactual_index,
+        actions=np.concatenate([source.actions[start:branch_frame], action[None]]),
+    )
+
+
 def atomic_episode(source: Episode, *, start: int, end: int, command: str, episode_id: str | None = None,
                    future: int = 0) -> Episode:
     """Frames `source[start : end + 1]` (end inclusive) labeled with their atomic command, followed by up to
@@ -379,6 +453,7 @@ def atomic_episode(source: Episode, *, start: int, end: int, command: str, episo
         source_episode_id=source.episode_id,
         source_start=source.source_start + start,
         atomic_command=command,
+        actions=None if source.actions is None else source.actions[sl],
     )
 
 
@@ -389,11 +464,13 @@ def write_episodes(
     *,
     version: str = "1.0.0",
     description: str = "",
+    action_dim: int | None = None,
 ) -> Path:
     """Writes episodes as an RLDS dataset `data_dir/name/version` readable by `cast_jax.data.rlds`.
 
-    Episode ids must be unique within a split. The bytes depend on the episodes alone, not on the process
-    (`canonical_records`). Returns the dataset directory.
+    Episode ids must be unique within a split. With `action_dim` every episode carries [N, action_dim] actions
+    (manipulation), without it none does (navigation: the 1.0.0 records, byte for byte). The bytes depend on
+    the episodes alone, not on the process (`canonical_records`). Returns the dataset directory.
     """
     import tensorflow_datasets as tfds
 
@@ -402,16 +479,22 @@ def write_episodes(
         for ep in episodes:
             if ep.episode_id in seen:
                 raise ValueError(f"dataset {name!r}, split {split!r}: duplicate episode id {ep.episode_id!r}")
+            dim = None if ep.actions is None else ep.actions.shape[1]
+            if dim != action_dim:
+                raise ValueError(f"dataset {name!r}, episode {ep.episode_id!r}, field action: "
+                                 f"{'no actions' if dim is None else f'{dim}-D actions'}, but the dataset is written "
+                                 f"with action_dim={action_dim}")
             seen.add(ep.episode_id)
             yield ep.episode_id, ep.to_example()
 
     builder = tfds.dataset_builders.store_as_tfds_dataset(
         name=name,
         version=version,
-        features=episode_features(),
+        features=episode_features(action_dim),
         split_datasets={split: examples(split, eps) for split, eps in splits.items()},
         data_dir=str(data_dir),
-        description=description or f"CAST-schema navigation episodes (schema {SCHEMA_VERSION}).",
+        description=description or f"CAST-schema {'navigation' if action_dim is None else 'manipulation'} episodes "
+                                   f"(schema {SCHEMA_VERSION}).",
     )
     canonical_records(Path(builder.data_dir))
     return Path(builder.data_dir)
