@@ -2,7 +2,8 @@
 
 Modules: schema (the CAST branch layout and its writer), spacing (waypoint spacing table), rlds (open and
 standardize), trajectory (targets, masks, windows), statistics, frames (decode/augment), mixture,
-batches (the model-ready batch), pipeline (DataPipeline), testing (tagged synthetic data).
+batches (the model-ready batch), pipeline (DataPipeline), subtasks (per-step subtask/move labels of
+Bridge-layout episodes), testing (tagged synthetic data).
 
 Names are imported lazily, so that writing episodes (schema) does not pull in TensorFlow.
 """
@@ -28,6 +29,7 @@ _EXPORTS = {
     "Episode": "schema",
     "atomic_episode": "schema",
     "counterfactual_episode": "schema",
+    "manipulation_counterfactual": "schema",
     "hindsight_episode": "schema",
     "write_episodes": "schema",
 }
