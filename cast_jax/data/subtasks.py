@@ -78,7 +78,8 @@ def _where(file_path: str, episode_id: int) -> str:
 def step_labels(labels: Labels, file_path: str, episode_id: int, num_steps: int) -> dict[str, tuple[str, ...]]:
     """{"subtask": [T], "move": [T]} of one episode of `num_steps` steps, or a SubtaskLabelError naming it."""
     where = _where(file_path, episode_id)
-    entry = labels.get(file_path, {}).get(str(episode_id))
+    episodes = labels.get(file_path)
+    entry = episodes.get(str(episode_id)) if isinstance(episodes, Mapping) else None
     if not isinstance(entry, Mapping):
         raise SubtaskLabelError(f"{where}: no entry in the subtask file")
     reasoning = entry.get("reasoning")
@@ -87,14 +88,15 @@ def step_labels(labels: Labels, file_path: str, episode_id: int, num_steps: int)
     expected = [str(t) for t in range(num_steps)]
     if len(reasoning) != num_steps:
         missing = [t for t in expected if t not in reasoning]
-        first = missing[0] if missing else next(k for k in sorted(reasoning, key=str) if k not in expected)
+        extra = sorted((k for k in reasoning if k not in expected), key=lambda k: (not k.isdigit(), len(k), k))
+        first = missing[0] if missing else extra[0]  # numbered steps in numeric order
         raise SubtaskLabelError(f"{where}, step {first}: {len(reasoning)} labeled steps for the episode's "
                                 f"{num_steps} steps")
     out: dict[str, list[str]] = {field: [] for field in LABEL_FIELDS}
     for t in expected:
         step = reasoning.get(t)
         if not isinstance(step, Mapping):
-            raise SubtaskLabelError(f"{where}, step {t}: no labels (the file labels steps {sorted(reasoning)[:5]}...)")
+            raise SubtaskLabelError(f"{where}, step {t}: no labels")
         for field in LABEL_FIELDS:
             if not isinstance(step.get(field), str):
                 raise SubtaskLabelError(f"{where}, step {t}: no {field!r} label")
