@@ -89,7 +89,8 @@ def test_recorded_gcloud_commands(rehearsal):
     assert recorded[10] == ["delete", VM, zone, "--quiet"]
 
 
-def _wait_for_step(workdir: Path, step: int, timeout: float = 400) -> None:
+def _wait_for_step(workdir: Path, step: int, timeout: float = 1200) -> None:
+    # Generous: two worker processes compile and train here, and on a loaded 2-core machine that took over 400 s.
     deadline = time.time() + timeout
     while time.time() < deadline:
         if (workdir / "metrics.jsonl").exists() and max(losses(workdir), default=0) >= step:
