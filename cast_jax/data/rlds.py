@@ -27,6 +27,7 @@ import sys
 from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
+import numpy as np
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
@@ -249,6 +250,30 @@ def _per_step_common(episode: Mapping[str, Any], image: tf.Tensor) -> Trajectory
         "branch_id": tf.constant(int(Branch.HINDSIGHT), tf.int32),
         "branch_index": tf.constant(-1, tf.int32),
     }
+
+
+def bridge_features(image_size: tuple[int, int], *, cameras: tuple[str, ...] = ("image_0",), action_dim: int = 7,
+                    state_dim: int = 7) -> tfds.features.FeaturesDict:
+    """The step/episode layout of Bridge as published in Open X-Embodiment (`bridge_dataset`): JPEG frames of
+    `cameras` (H, W, 3) uint8, state [state_dim], action [action_dim], the instruction, reward, discount, RLDS
+    flags, and episode_metadata file_path / episode_id (what `standardize_bridge` reads)."""
+    image = tfds.features.Image(shape=(*image_size, 3), dtype=np.uint8, encoding_format="jpeg")
+    step = tfds.features.FeaturesDict({
+        "observation": tfds.features.FeaturesDict({
+            **{camera: image for camera in cameras},
+            "state": tfds.features.Tensor(shape=(state_dim,), dtype=np.float32),
+        }),
+        "action": tfds.features.Tensor(shape=(action_dim,), dtype=np.float32),
+        "language_instruction": tfds.features.Text(),
+        "reward": tfds.features.Scalar(dtype=np.float32),
+        "discount": tfds.features.Scalar(dtype=np.float32),
+        "is_first": np.bool_,
+        "is_last": np.bool_,
+        "is_terminal": np.bool_,
+    })
+    metadata = tfds.features.FeaturesDict({"file_path": tfds.features.Text(),
+                                           "episode_id": tfds.features.Scalar(dtype=np.int32)})
+    return tfds.features.FeaturesDict({"steps": tfds.features.Dataset(step), "episode_metadata": metadata})
 
 
 def standardize_bridge(episode: Mapping[str, Any], source: DataSource) -> Trajectory:

@@ -104,36 +104,11 @@ def tagged_episode(
 
 
 def bridge_features(image_size: tuple[int, int] = (32, 32), action_dim: int = 7):
-    """The step/episode layout of the Bridge dataset as published in Open X-Embodiment (bridge_dataset);
-    another `action_dim` makes a malformed copy (for bad-input tests)."""
-    import tensorflow_datasets as tfds
+    """Bridge's published layout with its two cameras (`rlds.bridge_features`); another `action_dim` makes a
+    malformed copy (for bad-input tests)."""
+    from cast_jax.data.rlds import bridge_features as published
 
-    image = tfds.features.Image(shape=(*image_size, 3), dtype=np.uint8, encoding_format="jpeg")
-    return tfds.features.FeaturesDict(
-        {
-            "steps": tfds.features.Dataset(
-                {
-                    "observation": tfds.features.FeaturesDict(
-                        {
-                            "image_0": image,
-                            "image_1": image,
-                            "state": tfds.features.Tensor(shape=(7,), dtype=np.float32),
-                        }
-                    ),
-                    "action": tfds.features.Tensor(shape=(action_dim,), dtype=np.float32),
-                    "language_instruction": tfds.features.Text(),
-                    "reward": tfds.features.Scalar(dtype=np.float32),
-                    "discount": tfds.features.Scalar(dtype=np.float32),
-                    "is_first": np.bool_,
-                    "is_last": np.bool_,
-                    "is_terminal": np.bool_,
-                }
-            ),
-            "episode_metadata": tfds.features.FeaturesDict(
-                {"file_path": tfds.features.Text(), "episode_id": tfds.features.Scalar(dtype=np.int32)}
-            ),
-        }
-    )
+    return published(image_size, cameras=("image_0", "image_1"), action_dim=action_dim)
 
 
 def bridge_episode(tag: int, actions: np.ndarray, instruction: str, image_size: tuple[int, int] = (32, 32)) -> dict:

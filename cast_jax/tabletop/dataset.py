@@ -45,28 +45,6 @@ from cast_jax.tabletop.scene import scene_to_dict
 SPLITS: tuple[str, ...] = ("train", "val")
 
 
-def bridge_features(image_size: int):
-    """The tfds FeaturesDict of the layout above (tfds imported lazily, as the schema module does)."""
-    import tensorflow_datasets as tfds
-
-    step = tfds.features.FeaturesDict({
-        "observation": tfds.features.FeaturesDict({
-            "image_0": tfds.features.Image(shape=(image_size, image_size, 3), encoding_format="jpeg"),
-            "state": tfds.features.Tensor(shape=(STATE_DIM,), dtype=np.float32),
-        }),
-        "action": tfds.features.Tensor(shape=(ACTION_DIM,), dtype=np.float32),
-        "language_instruction": tfds.features.Text(),
-        "reward": tfds.features.Scalar(dtype=np.float32),
-        "discount": tfds.features.Scalar(dtype=np.float32),
-        "is_first": np.bool_,
-        "is_last": np.bool_,
-        "is_terminal": np.bool_,
-    })
-    metadata = tfds.features.FeaturesDict({"file_path": tfds.features.Text(),
-                                           "episode_id": tfds.features.Scalar(dtype=np.int32)})
-    return tfds.features.FeaturesDict({"steps": tfds.features.Dataset(step), "episode_metadata": metadata})
-
-
 def episode_seed(seed: int, split: str, index: int) -> int:
     return int(np.random.SeedSequence([seed, SPLITS.index(split), index, 43]).generate_state(1)[0])
 
@@ -106,6 +84,8 @@ def write_dataset(out_dir: str | Path, episodes: int, *, val_episodes: int = 0, 
     """
     import tensorflow_datasets as tfds
 
+    from cast_jax.data.rlds import bridge_features
+
     if episodes < 1 or val_episodes < 0:
         raise ValueError(f"need episodes >= 1 and val_episodes >= 0, got {episodes} and {val_episodes}")
     out = prepare_output_dir(out_dir)
@@ -131,7 +111,8 @@ def write_dataset(out_dir: str | Path, episodes: int, *, val_episodes: int = 0, 
     if val_episodes:
         split_datasets["val"] = examples("val", episodes)
     builder = tfds.dataset_builders.store_as_tfds_dataset(
-        name=name, version="1.0.0", features=bridge_features(image_size), split_datasets=split_datasets,
+        name=name, version="1.0.0", split_datasets=split_datasets,
+        features=bridge_features((image_size, image_size), action_dim=ACTION_DIM, state_dim=STATE_DIM),
         data_dir=str(out / "tfds"),
         description="Scripted tabletop pick-and-place demonstrations in the Open X-Embodiment Bridge layout.",
     )
