@@ -85,22 +85,29 @@ def write_behaviour_dataset(root, seed: int = 0) -> str:
     return str(root)
 
 
-def train_tiny_run(root: Path) -> str:
-    """Trains the tiny atomic policy of tests/atomic for one step (no evaluation) and returns its workdir."""
-    from cast_jax.train.loop import train
+def tiny_training_config(data_dir: str, root: Path, steps: int, eval_interval: int = 0):
+    """configs/atomic.py's tiny variant with tiny_model_config's model, on the "behaviours" dataset in `data_dir`,
+    training `steps` steps into root/run (saved at the last step, evaluated every `eval_interval` steps)."""
     from configs.atomic import get_config
 
     config = get_config("tiny")
     small = tiny_model_config().to_dict()
     config.model.update({k: tuple(v) if isinstance(v, list) else v for k, v in small.items() if k in config.model})
-    config.data.source, config.data.name = "rlds", "behaviours"
-    config.data.data_dir = write_behaviour_dataset(root / "tfds")
+    config.data.source, config.data.name, config.data.data_dir = "rlds", "behaviours", data_dir
     config.data.shuffle_buffer, config.data.num_threads = 200, 1
     config.workdir, config.cache_dir = str(root / "run"), str(root / "cache")
     config.batch_size, config.eval.batch_size, config.eval.num_batches = 12, 12, 1
-    config.num_steps, config.save_interval, config.eval_interval, config.log_interval = 1, 1, 0, 1
+    config.num_steps, config.save_interval, config.eval_interval, config.log_interval = steps, steps, eval_interval, 1
     config.optimizer.warmup_steps = 0
     config.checkpoint.async_save = False
+    return config
+
+
+def train_tiny_run(root: Path) -> str:
+    """Trains the tiny atomic policy of tests/atomic for one step (no evaluation) and returns its workdir."""
+    from cast_jax.train.loop import train
+
+    config = tiny_training_config(write_behaviour_dataset(root / "tfds"), root, steps=1)
     train(config)
     return config.workdir
 
