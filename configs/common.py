@@ -120,6 +120,11 @@ def data_fields(c: ml_collections.ConfigDict, *, datasets: str, branch_weights: 
     # Navigation chunks past an episode's last pose: "mask" (no target) | "hold" (stand still, trained like real
     # steps; cast_jax.data.config.TrajectoryConfig.chunk_end).
     c.data.chunk_end = "mask"
+    # Counterfactual frames before the branch frame b that also train on the counterfactual instruction
+    # (cast_jax.data.config.TrajectoryConfig.counterfactual_label_frames): None = the whole prefix (the paper's
+    # choice); a single-frame policy learns from a prefix frame whose chunk is all executed motion only that the
+    # instruction does not matter, since the same frame carries every branch's instruction with that one motion.
+    c.data.counterfactual_label_frames = ml_collections.config_dict.placeholder(int)
     c.data.augment = True
     c.data.shuffle_buffer = 50_000
     c.data.num_threads = 8

@@ -116,6 +116,9 @@ class TrajectoryConfig:
             raise ValueError(f"horizon and window must be >= 1, got {self.horizon}, {self.window}")
         if self.chunk_end not in CHUNK_ENDS:
             raise ValueError(f"chunk_end must be one of {CHUNK_ENDS}, got {self.chunk_end!r}")
+        frames = self.counterfactual_label_frames
+        if frames is not None and frames < 0:
+            raise ValueError(f"counterfactual_label_frames must be None or >= 0, got {frames}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -71,7 +71,9 @@ def vla_pipeline_config(config: ml_collections.ConfigDict, *, split: str, batch_
                                           stats_group=name, label=f"{name}/{branch}",
                                           allow_short_episodes=branch == "atomic"))
     return pipeline_config(
-        config, sources, trajectory=TrajectoryConfig(horizon=horizon, chunk_end=d.chunk_end),
+        config, sources, trajectory=TrajectoryConfig(
+            horizon=horizon, chunk_end=d.chunk_end,
+            counterfactual_label_frames=d.get("counterfactual_label_frames")),
         frames=FrameConfig(image_size=(image_size, image_size), augment=d.augment and split == d.train_split),
         normalization=Normalization(d.normalization), batch_size=batch_size)
 
