@@ -86,8 +86,10 @@ def apply_override(config: ml_collections.ConfigDict, dotted: str, text: str) ->
     try:
         node[leaf] = value
     except TypeError as e:
+        # An unset field (a placeholder) has no value to take the type from, only its declared type.
+        expected = node.get_ref(leaf).get_type() if current is None else type(current)
         raise ConfigError(
-            f"--config.{dotted}={text}: expected {type(current).__name__}, got {type(value).__name__}"
+            f"--config.{dotted}={text}: expected {expected.__name__}, got {type(value).__name__}"
         ) from e
 
 

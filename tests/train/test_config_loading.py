@@ -88,3 +88,17 @@ def test_a_leading_tilde_is_expanded_in_every_string_field(monkeypatch, tmp_path
         c.a = "/elsewhere"
     assert c.inner.b == "/elsewhere"  # still one reference
     assert (c.keep, c.other) == ("x~/y", "~user/z")  # only ``~`` and ``~/...``: not inside, not another user's
+
+
+def test_counterfactual_label_frames_reaches_the_pipeline():
+    """The whole prefix by default (the paper's choice); an override narrows it to the frames before the branch."""
+    from cast_jax.tasks import pipeline_stream
+
+    def trajectory(overrides):
+        c = config_from_args("nav:tiny", overrides)
+        return pipeline_stream.vla_pipeline_config(c, split="train", batch_size=8, image_size=28, horizon=8).trajectory
+
+    assert trajectory([]).counterfactual_label_frames is None
+    assert trajectory([("data.counterfactual_label_frames", "1")]).counterfactual_label_frames == 1
+    with pytest.raises(ConfigError, match=r"counterfactual_label_frames=one: expected int"):
+        config_from_args("nav:tiny", [("data.counterfactual_label_frames", "one")])
