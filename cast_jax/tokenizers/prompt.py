@@ -5,6 +5,11 @@
            + [PAD] ...                  (input_mask 0)
 
 Image tokens precede the text inside the model, with mask_ar 0 and input_mask 1.
+
+"\\n" is the tokenizer's own piece (`TextTokenizer.newline_id`, read from the sentencepiece model a checkpoint
+embeds): 108 in PaliGemma's tokenizer, another id in the small ones cast_jax trains (`tokenizers.training`). So
+the prefix is what Hugging Face's PaliGemmaProcessor builds with the same tokenizer (BOS + prompt + "\\n"
+tokenized), whichever tokenizer a run used; there is no default id to fall back on.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ def build_text_sequence(
     *,
     max_prefix_len: int,
     max_suffix_len: int = 0,
-    newline_id: int = vocab.NEWLINE_ID,
+    newline_id: int,
 ) -> dict[str, np.ndarray]:
     """Lays out one example.
 
@@ -31,6 +36,7 @@ def build_text_sequence(
       suffix_ids: target ids (e.g. action tokens), EOS is appended; None at inference time.
       max_prefix_len: room for BOS + prompt + "\\n"; a longer prompt is truncated (see `truncated`).
       max_suffix_len: room for suffix + EOS; must hold the whole suffix (targets are never cut).
+      newline_id: the tokenizer's id of "\\n" (`TextTokenizer.newline_id`), which ends the prefix.
 
     Returns:
       dict of [L] arrays with L = max_prefix_len + max_suffix_len: `tokens` int32, `input_mask`,

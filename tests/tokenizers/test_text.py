@@ -36,7 +36,7 @@ def test_missing_or_foreign_file(tmp_path):
 
 
 def test_prefix_suffix_layout():
-    seq = build_text_sequence([11, 12, 13], [301, 302], max_prefix_len=6, max_suffix_len=4)
+    seq = build_text_sequence([11, 12, 13], [301, 302], max_prefix_len=6, max_suffix_len=4, newline_id=108)
     np.testing.assert_array_equal(seq["tokens"], [2, 11, 12, 13, 108, 301, 302, 1, 0, 0])
     np.testing.assert_array_equal(seq["input_mask"], [1] * 8 + [0] * 2)
     np.testing.assert_array_equal(seq["mask_ar"], [0] * 5 + [1] * 3 + [0] * 2)
@@ -45,13 +45,14 @@ def test_prefix_suffix_layout():
 
 
 def test_inference_prefix_and_truncation():
-    seq = build_text_sequence(list(range(10, 20)), None, max_prefix_len=6)
+    seq = build_text_sequence(list(range(10, 20)), None, max_prefix_len=6, newline_id=108)
     np.testing.assert_array_equal(seq["tokens"], [2, 10, 11, 12, 13, 108])
     assert seq["truncated"] and not seq["loss_mask"].any()
     with pytest.raises(ValueError, match="max_suffix_len"):
-        build_text_sequence([1], [5, 6, 7], max_prefix_len=4, max_suffix_len=3)
+        build_text_sequence([1], [5, 6, 7], max_prefix_len=4, max_suffix_len=3, newline_id=108)
 
 
 def test_batch_stacks_examples():
-    batch = build_text_batch([[5], [5, 6, 7]], [[9], [9]], max_prefix_len=5, max_suffix_len=2)
+    batch = build_text_batch([[5], [5, 6, 7]], [[9], [9]], max_prefix_len=5, max_suffix_len=2, newline_id=4)
     assert batch["tokens"].shape == (2, 7) and batch["prefix_len"].tolist() == [3, 5]
+    assert batch["tokens"][0, 2] == batch["tokens"][1, 4] == 4  # the given newline ends each prefix

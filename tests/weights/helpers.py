@@ -12,7 +12,7 @@ from cast_jax.models.gemma import GemmaConfig
 from cast_jax.models.paligemma import PaliGemma, PaliGemmaConfig
 from cast_jax.models.siglip import SigLIPConfig
 from cast_jax.tokenizers.prompt import build_text_batch
-from cast_jax.tokenizers.vocab import VocabLayout
+from cast_jax.tokenizers.vocab import NEWLINE_ID, VocabLayout
 from cast_jax.weights.tree import expected_shapes, unflatten
 
 BASE_VOCAB = 300  # the piece count of the session's tiny sentencepiece model (tests/conftest.py)
@@ -53,7 +53,8 @@ def padded_batch(config: PaliGemmaConfig, seed: int = 0, *, suffix: bool = True)
     top = config.vocab.base_size
     prompts = [rng.integers(5, top, n).tolist() for n in (1, 4, 7)]
     suffixes = [rng.integers(5, top, n).tolist() for n in (3, 1, 2)] if suffix else None
-    text = build_text_batch(prompts, suffixes, max_prefix_len=10, max_suffix_len=5 if suffix else 0)
+    text = build_text_batch(prompts, suffixes, max_prefix_len=10, max_suffix_len=5 if suffix else 0,
+                            newline_id=NEWLINE_ID)
     size = config.vision.image_size
     image = rng.integers(0, 256, (len(prompts), size, size, 3), dtype=np.uint8)
     return Batch(image, text["tokens"], text["input_mask"], text["mask_ar"])

@@ -1,5 +1,6 @@
 """An exported model used the Hugging Face way: AutoProcessor on an image and the prompt, `generate` restricted to
-the action tokens, the tokens decoded with action_tokenizer.json alone -> the actions of `VLAPolicy.act`."""
+the action tokens, the tokens decoded with action_tokenizer.json alone -> the actions of `VLAPolicy.act`, with a
+tokenizer laid out as PaliGemma's ("\\n" at 108) and with one cast_jax trains itself ("\\n" elsewhere)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from cast_jax.data.normalization import ActionNormalization, maps_to_json
 from cast_jax.models.paligemma import PaliGemmaConfig
 from cast_jax.policies.vla import KIND, VLAPolicy
 from cast_jax.tokenizers.action import BinActionTokenizer
+from cast_jax.tokenizers.text import TextTokenizer
+from cast_jax.tokenizers.training import train_sentencepiece
 from cast_jax.tokenizers.vocab import NEWLINE_ID, VocabLayout
 from cast_jax.weights import save_hf
 from tests.conftest import CORPUS
@@ -40,10 +43,23 @@ def gemma_like_tokenizer(path, vocab_size: int) -> str:
     return str(path)
 
 
-def small_config(num_action_tokens: int = 0) -> PaliGemmaConfig:
-    """The tiny test model with room in its vocabulary for Gemma's special pieces and the bytes."""
+def small_config(num_action_tokens: int = 0, base_size: int = 512) -> PaliGemmaConfig:
+    """The tiny test model; by default with room in its vocabulary for Gemma's special pieces and the bytes."""
     config = tiny_config("gqa")
-    return dataclasses.replace(config, vocab=VocabLayout(base_size=512, num_action_tokens=num_action_tokens))
+    return dataclasses.replace(config, vocab=VocabLayout(base_size=base_size, num_action_tokens=num_action_tokens))
+
+
+def tokenizer_and_config(kind: str, tmp_path, num_action_tokens: int) -> tuple[str, PaliGemmaConfig]:
+    """The tokenizer's path and the tiny model: `gemma_like_tokenizer` ("\\n" at 108) for "gemma_like"; for
+    "trained", cast_jax's own trainer at a config's size (`config.tokenizer.train_vocab_size` 300), which puts "\\n"
+    at another id, with the model's base vocabulary its pieces, as a run with such a tokenizer builds it."""
+    if kind == "gemma_like":
+        config = small_config(num_action_tokens)
+        return gemma_like_tokenizer(tmp_path / "tok.model", config.vocab.base_size), config
+    path = str(train_sentencepiece(CORPUS, tmp_path / "trained.model", vocab_size=300))
+    tokenizer = TextTokenizer(path)
+    assert tokenizer.newline_id != NEWLINE_ID  # the case this covers
+    return path, small_config(num_action_tokens, base_size=tokenizer.vocab_size)
 
 
 def decode_with_action_tokenizer_json(tokens: np.ndarray, spec: dict) -> np.ndarray:
@@ -53,18 +69,18 @@ def decode_with_action_tokenizer_json(tokens: np.ndarray, spec: dict) -> np.ndar
     return values.reshape(spec["horizon"], spec["action_dim"])
 
 
-@pytest.mark.slow  # ~35 s on 2 CPU cores: transformers' generate, one call per instruction
-def test_auto_processor_and_generate_give_the_actions_of_act(tmp_path):
+@pytest.mark.slow  # ~35 s each on 2 CPU cores: transformers' generate, one call per instruction
+@pytest.mark.parametrize("tokenizer", ["gemma_like", "trained"])
+def test_auto_processor_and_generate_give_the_actions_of_act(tmp_path, tokenizer):
     import torch
     import transformers
 
     torch.set_num_threads(1)
-    config = small_config(num_action_tokens=16)
+    spm_path, config = tokenizer_and_config(tokenizer, tmp_path, num_action_tokens=16)
     bins = BinActionTokenizer(num_bins=16, horizon=4, action_dim=2, first_token_id=config.vocab.first_action_id)
-    spm_path = gemma_like_tokenizer(tmp_path / "tok.model", config.vocab.base_size)
     params = random_params(config, seed=3)
     metadata = {"policy": KIND, "model": config.to_dict(),
-                "tokenizer": TokenizerSpec(spm_model=spm_path, action=bins, max_prefix_len=24).to_metadata(),
+                "tokenizer": TokenizerSpec(spm_model=spm_path, action=bins, max_prefix_len=40).to_metadata(),
                 "action_normalization": maps_to_json({"sim": ActionNormalization.identity(2)})}
     policy = VLAPolicy(metadata, params)
     out = save_hf(params, config, tmp_path / "hf", tokenizer=spm_path, action_tokenizer=bins)
@@ -80,6 +96,9 @@ def test_auto_processor_and_generate_give_the_actions_of_act(tmp_path):
     for instruction in INSTRUCTIONS:
         image = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
         inputs = processor(images=image, text=instruction, return_tensors="pt")
+        ours = policy.inputs(image[None], [instruction])
+        prompt = [config.vocab.image_token_id] * config.vision.num_patches + ours.tokens[0][ours.input_mask[0]].tolist()
+        assert inputs["input_ids"][0].tolist() == prompt  # the whole prefix, the tokenizer's "\\n" included
         with torch.no_grad():
             generated = model.generate(**inputs, max_new_tokens=spec["horizon"] * spec["action_dim"],
                                        do_sample=False, suppress_tokens=suppress)
