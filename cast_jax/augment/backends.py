@@ -1,6 +1,8 @@
 """The VLM backend a config names (vlm.backend), with its price and the wrappers a network backend needs.
 
     oracle, noisy_oracle   answers from the generated scenes (cast_jax.augment.vlm.oracle); free
+    tabletop_oracle        manipulation counterfactual tasks from the tabletop's scenes.json
+                           (cast_jax.augment.vlm.tabletop_oracle); free
     openai                 an OpenAI-compatible endpoint (cast_jax.augment.vlm.openai_backend)
     gemini                 Google's Gemini API or Vertex AI, vlm.mode online or batch
                            (cast_jax.augment.vlm.gemini_backend; needs the `vlm` extra)
@@ -19,7 +21,7 @@ from cast_jax.augment.vlm.remote import RemoteBackend
 from cast_jax.augment.vlm.transport import RetryPolicy
 from cast_jax.errors import ConfigError
 
-BACKENDS = ("oracle", "noisy_oracle", "gemini", "openai")
+BACKENDS = ("oracle", "noisy_oracle", "tabletop_oracle", "gemini", "openai")
 NETWORK = ("gemini", "openai")
 MODES = ("online", "batch")
 DEFAULT_MODEL = {"gemini": "gemini-2.5-pro", "openai": "gpt-4o-mini"}
@@ -76,6 +78,10 @@ def make(config: ml_collections.ConfigDict, src: Path, answers: Path, guard: Cos
     v = config.vlm
     if v.backend == "oracle":
         return ValidatingBackend(OracleBackend(root=src))
+    if v.backend == "tabletop_oracle":
+        from cast_jax.augment.vlm.tabletop_oracle import TabletopOracleBackend
+
+        return ValidatingBackend(TabletopOracleBackend(src))
     if v.backend == "noisy_oracle":
         return ValidatingBackend(NoisyOracleBackend(v.accuracy_hindsight, v.accuracy_counterfactual, v.seed,
                                                     root=src))

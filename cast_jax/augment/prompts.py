@@ -1,4 +1,4 @@
-"""The VLM prompts of the navigation pipeline: text, response schema and version of every stage, in one place.
+"""The VLM prompts of the CAST pipeline: text, response schema and version of every stage, in one place.
 
 Stages, in pipeline order (REFERENCE section 6; the texts are ours, after the paper's appendix):
   describe        two consecutive subsampled frames (previous, current) -> one description;
@@ -8,6 +8,13 @@ Stages, in pipeline order (REFERENCE section 6; the texts are ours, after the pa
                   command -> alternatives [{"atomic_command", "instruction", "reasoning"}], each with a
                   different command, none the executed one (the schema's enum leaves it out).
 
+Manipulation (a second set, after the paper's appendix; the data already carries its task labels, so there
+is no describe/summarize/filter):
+  manip_counterfactual  the image at a subtask boundary + the task instructions + the subtasks executed so
+                  far + the subtask being started + the subtasks the atomic policy can execute from here
+                  -> alternatives [{"task", "subtask", "reasoning"}]: a different task, each paired with
+                  the subtask it starts with (an enum of the offered subtasks, the executed one left out).
+
 A builder per stage makes the `VLMRequest` from typed inputs and a parser turns a validated answer into
 typed results. Text and schema are part of every request's id, so editing either re-asks every
 question; bump the stage's version with any change, so that reports and stores say which prompt
@@ -15,8 +22,10 @@ produced an answer.
 
 `ref` (privileged context, see cast_jax.augment.vlm.base) holds what oracle backends read: describe
 {"trajectory", "frames": [previous, current]}; summarize and filter {"trajectory", "start", "end"}
-(inclusive pose indices of the window); counterfactual {"trajectory", "frame"}. The builders add the
-typed inputs an oracle needs as well ("instructions" for filter, "executed" for counterfactual).
+(inclusive pose indices of the window); counterfactual {"trajectory", "frame"}; manip_counterfactual
+{"episode" (the source episode's file path), "frame"}. The builders add the typed inputs an oracle needs as
+well ("instructions" for filter, "executed" for counterfactual; "executed", "instructions" and "subtasks"
+for manip_counterfactual).
 """
 
 from __future__ import annotations
@@ -26,7 +35,15 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from cast_jax.atomic_commands import ATOMIC_COMMANDS, AtomicCommand
-from cast_jax.augment.vlm.base import COUNTERFACTUAL, DESCRIBE, FILTER, SUMMARIZE, VLMRequest, thaw_json
+from cast_jax.augment.vlm.base import (
+    COUNTERFACTUAL,
+    DESCRIBE,
+    FILTER,
+    MANIP_COUNTERFACTUAL,
+    SUMMARIZE,
+    VLMRequest,
+    thaw_json,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,8 +119,32 @@ atomic command its motion starts with, a different one for each, from this list 
         atomic_command={"type": "string", "enum": list(ATOMIC_COMMANDS)},
         instruction=_TEXT, reasoning={"type": "string"})}))
 
+MAX_MANIP_COUNTERFACTUALS = 8
+
+MANIP_COUNTERFACTUAL_PROMPT = StagePrompt(MANIP_COUNTERFACTUAL, "manip_counterfactual/1", """\
+A robot arm is doing a tabletop task; the image is its current camera view, at the moment it starts a new
+subtask. The task it was doing is any of these instructions:
+{instructions}
+Subtasks it has finished so far, in order: {subtasks}
+It is now starting the subtask "{executed}".
+
+Propose other tasks the arm could do instead, starting from exactly this moment and this scene: for example
+picking up a different object, putting the object into or onto a different container, or, if it already holds
+an object, putting that object somewhere else. For each task:
+- write it as one short instruction (5 to 15 words) in the style of the original ones, naming objects and
+  containers by their colour and kind as they appear in the image;
+- propose only tasks that are possible here: every object and container it names is in the image, and while
+  the arm holds an object, the task is about that object;
+- pair it with the subtask the arm must start with to do it, from this list (never "{executed}"):
+{alternatives}
+- give one sentence of reasoning saying what in the image makes the task possible.
+Every task must differ from the original instructions and from the other proposals.""",
+    _object(counterfactuals={"type": "array", "maxItems": MAX_MANIP_COUNTERFACTUALS, "items": _object(
+        task=_TEXT, subtask={"type": "string", "enum": ["<the offered subtasks>"]}, reasoning={"type": "string"})}))
+
 PROMPTS: dict[str, StagePrompt] = {
-    p.stage: p for p in (DESCRIBE_PROMPT, SUMMARIZE_PROMPT, FILTER_PROMPT, COUNTERFACTUAL_PROMPT)
+    p.stage: p for p in (DESCRIBE_PROMPT, SUMMARIZE_PROMPT, FILTER_PROMPT, COUNTERFACTUAL_PROMPT,
+                         MANIP_COUNTERFACTUAL_PROMPT)
 }
 
 
@@ -216,6 +257,57 @@ def counterfactual_request(image_jpeg: bytes, commands_so_far: Sequence[str | At
     )
     return VLMRequest(p.stage, p.version, text, (_image(image_jpeg, "image_jpeg"),),
                       counterfactual_schema(executed), _with(ref, executed=executed))
+
+
+def manip_counterfactual_schema(executed: str, alternatives: Sequence[str]) -> dict[str, Any]:
+    """The manipulation schema whose subtask enum is `alternatives` (in order, without repeats and without
+    `executed`)."""
+    offered = [a for a in dict.fromkeys(_texts(alternatives, "alternatives")) if a != executed]
+    if not offered:
+        raise ValueError(f"manip_counterfactual needs at least one subtask other than {executed!r} to offer")
+    schema = thaw_json(MANIP_COUNTERFACTUAL_PROMPT.schema)
+    schema["properties"]["counterfactuals"]["items"]["properties"]["subtask"]["enum"] = offered
+    return schema
+
+
+def manip_counterfactual_request(image_jpeg: bytes, instructions: Sequence[str], subtasks_so_far: Sequence[str],
+                                 executed: str, alternatives: Sequence[str],
+                                 ref: Mapping[str, Any]) -> VLMRequest:
+    """Other tasks at the subtask boundary shown by `image_jpeg`, where the arm starts subtask `executed`;
+    `alternatives` are the subtasks the answer may pair them with (the atomic policy's commands)."""
+    (executed,) = _texts([executed], "executed")
+    instructions = _texts(instructions, "instructions")
+    if not instructions:
+        raise ValueError("manip_counterfactual needs the episode's task instructions (got none)")
+    done = _texts(subtasks_so_far, "subtasks_so_far")
+    schema = manip_counterfactual_schema(executed, alternatives)
+    offered = schema["properties"]["counterfactuals"]["items"]["properties"]["subtask"]["enum"]
+    p = MANIP_COUNTERFACTUAL_PROMPT
+    text = p.template.format(instructions=_numbered(instructions), subtasks=", ".join(done) if done else "(none yet)",
+                             executed=executed, alternatives="\n".join(f"- {a}" for a in offered))
+    return VLMRequest(p.stage, p.version, text, (_image(image_jpeg, "image_jpeg"),), schema,
+                      _with(ref, executed=executed, instructions=instructions, subtasks=list(offered)))
+
+
+@dataclasses.dataclass(frozen=True)
+class ManipCounterfactual:
+    """One alternative task; `index` is its position in the answer's list."""
+
+    task: str
+    subtask: str
+    reasoning: str
+    index: int
+
+
+def parse_manip_counterfactual(answer: Mapping[str, Any]) -> list[ManipCounterfactual]:
+    """The proposals in answer order, keeping the first of any repeated task (tasks may share a subtask:
+    several tasks start by picking up the same object)."""
+    out: dict[str, ManipCounterfactual] = {}
+    for i, item in enumerate(answer["counterfactuals"]):
+        task = item["task"].strip()
+        if task not in out:
+            out[task] = ManipCounterfactual(task, item["subtask"], item["reasoning"].strip(), i)
+    return list(out.values())
 
 
 def parse_describe(answer: Mapping[str, Any]) -> str:

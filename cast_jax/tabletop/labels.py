@@ -53,3 +53,53 @@ def move(action: np.ndarray, gripper_before: float) -> str:
     if abs(action[5]) >= TURN_THRESHOLD:
         return "rotate counterclockwise" if action[5] > 0 else "rotate clockwise"
     return "stop"
+
+
+def held_at(scene: Scene, goal: Goal, subtask_label: str) -> str:
+    """The id of the object the arm holds when the planner starts `subtask_label` of `goal` ("" for none).
+
+    A segment starts at its first phase: "pick up the X" at the approach (nothing held); "move the X to the
+    V" and "place the X ..." with X in the gripper; "stop" ends a pick holding its object and a put holding
+    nothing; "release the Y" holds Y.
+    """
+    if goal.is_put and subtask_label in (subtask(scene, goal, "transport"), subtask(scene, goal, "release")):
+        return goal.object
+    if not goal.is_put and subtask_label == subtask(scene, goal, "done"):
+        return goal.object
+    for item in scene.objects:
+        if subtask_label == f"release the {item.name}":
+            return item.id
+    return ""
+
+
+def lowered_at(scene: Scene, goal: Goal, subtask_label: str) -> bool:
+    """Whether the arm is lowered over the goal's vessel when `subtask_label` of `goal` starts (a "place")."""
+    return goal.is_put and subtask_label == subtask(scene, goal, "release")
+
+
+def first_subtask(scene: Scene, goal: Goal, held: str = "", lowered: bool = False) -> str | None:
+    """The label of the planner's first step towards `goal` from a decision point holding `held` (an object
+    id, "" for none), `lowered` over a vessel or at travel height; None when that goal is to keep holding
+    the held object (nothing to do).
+
+    Lowered, the planner first lifts the held object again, which the labels count to picking it up.
+    """
+    if not held:
+        return subtask(scene, goal, "approach")
+    if held != goal.object:
+        return subtask(scene, goal, "drop", scene.item(held).name)
+    if not goal.is_put:
+        return None
+    return subtask(scene, goal, "lift" if lowered else "transport")
+
+
+def offered_subtasks(scene: Scene, held: str = "", lowered: bool = False) -> list[str]:
+    """Every subtask that starts some goal of the scene from a decision point holding `held` (`lowered` as in
+    `first_subtask`): picking up any object when the gripper is empty, else carrying the held object to any
+    vessel (lifting it first when lowered) or releasing it."""
+    if not held:
+        return [subtask(scene, Goal(o.id), "approach") for o in scene.objects]
+    item = scene.item(held)
+    carry = [subtask(scene, Goal(held), "lift")] if lowered else [
+        subtask(scene, Goal(held, v.id), "transport") for v in scene.vessels]
+    return [*carry, f"release the {item.name}"]

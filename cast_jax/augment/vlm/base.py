@@ -29,6 +29,9 @@ SUMMARIZE = "summarize"
 FILTER = "filter"
 COUNTERFACTUAL = "counterfactual"
 STAGES: tuple[str, ...] = (DESCRIBE, SUMMARIZE, FILTER, COUNTERFACTUAL)
+# Manipulation asks one question: counterfactual tasks at a subtask boundary (the data already has its task labels).
+MANIP_COUNTERFACTUAL = "manip_counterfactual"
+MANIP_STAGES: tuple[str, ...] = (MANIP_COUNTERFACTUAL,)
 
 # Part of every id: changing how ids are computed must change every id, not collide with old ones.
 REQUEST_FORMAT = "cast_jax.vlm.request/1"

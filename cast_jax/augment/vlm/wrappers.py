@@ -13,6 +13,7 @@ from typing import Any
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
 from cast_jax.augment.vlm.base import (
     COUNTERFACTUAL,
+    MANIP_COUNTERFACTUAL,
     AnswerError,
     VLMBackend,
     VLMRequest,
@@ -29,7 +30,11 @@ class BudgetExceeded(InputError, RuntimeError):
 
 def semantic_problem(request: VLMRequest, answer: Any) -> str | None:
     """What makes a schema-valid answer unusable for its stage, or None. Counterfactual: every command in
-    the enum, none the executed one (`ref["executed"]`, read here and never sent) and none repeated."""
+    the enum, none the executed one (`ref["executed"]`, read here and never sent) and none repeated.
+    Manipulation counterfactuals: no subtask the executed one, no task repeated or one of the original
+    instructions (`ref["instructions"]`)."""
+    if request.stage == MANIP_COUNTERFACTUAL:
+        return _manip_problem(request, answer)
     if request.stage != COUNTERFACTUAL:
         return None
     executed, seen = request.ref.get("executed"), set()
@@ -42,6 +47,19 @@ def semantic_problem(request: VLMRequest, answer: Any) -> str | None:
         if command in seen:
             return f"counterfactuals[{i}].atomic_command {command!r} repeats an earlier one"
         seen.add(command)
+    return None
+
+
+def _manip_problem(request: VLMRequest, answer: Any) -> str | None:
+    executed = request.ref.get("executed")
+    seen = {" ".join(str(t).lower().split()) for t in request.ref.get("instructions", ())}
+    for i, item in enumerate(answer["counterfactuals"]):
+        if item["subtask"] == executed:
+            return f"counterfactuals[{i}].subtask is {executed!r}, the subtask the robot executed"
+        task = " ".join(item["task"].lower().split())
+        if task in seen:
+            return f"counterfactuals[{i}].task {item['task']!r} repeats an original instruction or an earlier task"
+        seen.add(task)
     return None
 
 
