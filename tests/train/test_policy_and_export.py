@@ -162,22 +162,42 @@ def test_init_from_an_exported_run_restores_its_weights(reference_run, session_d
 
 
 @pytest.mark.parity
-def test_hf_export_loads_with_auto_processor(reference_run, policy, tmp_path):
-    """The exported run's processor gives the image and prompt tokens `policy.act` feeds the model (the full
-    processor -> generate -> action_tokenizer.json path is tests/weights/test_processor.py)."""
+def test_hf_export_used_the_hugging_face_way_gives_the_actions_of_act(reference_run, policy, tmp_path):
+    """The exported run, whose tokenizer is one cast_jax trained ("\\n" not at PaliGemma's 108), used as its files
+    say: AutoProcessor on an image and the prompt gives the pixels and tokens `policy.act` feeds the model, and
+    greedy `generate` restricted to the action tokens, decoded with action_tokenizer.json and un-normalized with
+    dataset_statistics.json, gives `policy.act`'s chunk."""
+    torch = pytest.importorskip("torch")
     transformers = pytest.importorskip("transformers")
     from cast_jax.export_hf import export
+    from cast_jax.tokenizers.vocab import NEWLINE_ID
+    from tests.weights.test_processor import decode_with_action_tokenizer_json
 
-    processor = transformers.AutoProcessor.from_pretrained(export(str(reference_run), str(tmp_path / "hf")))
+    assert policy.encoder.text.newline_id != NEWLINE_ID
+    out = export(str(reference_run), str(tmp_path / "hf"))
+    processor = transformers.AutoProcessor.from_pretrained(out)
+    model = transformers.PaliGemmaForConditionalGeneration.from_pretrained(out).eval()
+    spec = json.loads((out / "action_tokenizer.json").read_text())
+    normalizations = json.loads((out / "dataset_statistics.json").read_text())["action_normalization"]
+    stats = next(iter(normalizations.values()))  # the first training dataset's, as `policies.load` picks
+    action_ids = range(spec["first_token_id"], spec["first_token_id"] + spec["num_bins"])
+    suppress = [i for i in range(model.config.text_config.vocab_size) if i not in action_ids]
     image = policy.preprocess_image(_images()[0])  # at the model's resolution
-    prompt = policy.tokenizer.prompt_template.format(instruction="turn left")
-    inputs = processor(images=image, text=prompt, return_tensors="np")
-    np.testing.assert_allclose(inputs["pixel_values"][0].transpose(1, 2, 0), image / 127.5 - 1, atol=1e-6)
-    ours = policy.inputs(image[None], ["turn left"])
-    ids = ours.tokens[0][ours.input_mask[0]]
     num_patches = policy.model_config.vision.num_patches
-    expected = [policy.model_config.vocab.image_token_id] * num_patches + ids.tolist()
-    # All but the final newline: this run's tiny sentencepiece model has "\n" at another id than PaliGemma's 108,
-    # which cast_jax's prompt layout writes.
-    assert inputs["input_ids"][0].tolist()[:-1] == expected[:-1]
-    assert (inputs["token_type_ids"] == 0).all() and inputs["attention_mask"].all()
+    for instruction in INSTRUCTIONS:
+        prompt = policy.tokenizer.prompt_template.format(instruction=instruction)
+        inputs = processor(images=image, text=prompt, return_tensors="pt")
+        np.testing.assert_allclose(inputs["pixel_values"][0].numpy().transpose(1, 2, 0), image / 127.5 - 1,
+                                   atol=1e-6)
+        ours = policy.inputs(image[None], [instruction])
+        ids = ours.tokens[0][ours.input_mask[0]].tolist()
+        expected = [policy.model_config.vocab.image_token_id] * num_patches + ids
+        assert inputs["input_ids"][0].tolist() == expected  # the tokenizer's own "\\n" ends both
+        assert (inputs["token_type_ids"] == 0).all() and inputs["attention_mask"].all()
+        with torch.no_grad():
+            generated = model.generate(**inputs, max_new_tokens=spec["horizon"] * spec["action_dim"],
+                                       do_sample=False, suppress_tokens=suppress)
+        tokens = generated[0, inputs["input_ids"].shape[1]:].numpy()
+        np.testing.assert_array_equal(tokens, policy.act_tokens(image, instruction))
+        chunk = decode_with_action_tokenizer_json(tokens, spec) * np.array(stats["scale"]) + np.array(stats["center"])
+        np.testing.assert_allclose(chunk, policy.act(image, instruction), atol=1e-5)
