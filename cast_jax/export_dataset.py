@@ -2,12 +2,15 @@
 
     python -m cast_jax.export_dataset --src=TFDS_DIR --format=rlds|lerobot --out=DIR [--name=NAME] [--fps=4]
 
---src is a built cast_jax dataset (the folder holding dataset_info.json: a GNM build, the synthetic world's data,
-an augmentation output with its hindsight, counterfactual and atomic branches). --format=rlds writes the Open
-X-Embodiment RLDS conventions (Octo, OpenVLA; cast_jax/interop/rlds_export.py) as DIR/NAME/VERSION;
---format=lerobot a LeRobot v3.0 dataset (LeRobot, openpi; cast_jax/interop/lerobot_export.py) in DIR. Both read
-and write one episode at a time and fill a folder beside DIR that becomes DIR only when complete; an existing
-non-empty DIR is refused.
+--src is a built cast_jax dataset (the folder holding dataset_info.json): navigation data in the CAST schema (a GNM
+build, the synthetic world's data, an augmentation output with its hindsight, counterfactual and atomic branches),
+manipulation data in the CAST schema 1.1.0 with per-step actions, whose exported action is the stored (7-D) action,
+or the tabletop world's Bridge-layout demonstrations; anything else is refused, naming what it lacks. Each exported
+step's instruction is one of its episode's labels, taken in turn (labels[t % K]); all K stay in the episode's
+metadata (cast_jax/interop/episodes.py). --format=rlds writes the Open X-Embodiment RLDS conventions (Octo,
+OpenVLA; cast_jax/interop/rlds_export.py) as DIR/NAME/VERSION; --format=lerobot a LeRobot v3.0 dataset (LeRobot,
+openpi; cast_jax/interop/lerobot_export.py) in DIR. Both read and write one episode at a time and fill a folder
+beside DIR that becomes DIR only when complete; an existing non-empty DIR is refused.
 """
 
 from __future__ import annotations
@@ -32,22 +35,22 @@ def export(src: str, out: str, fmt: str, name: str | None = None, fps: int = 4, 
     from cast_jax.interop import episodes, output
 
     output.check_fresh(out)
-    builder = episodes.open_source(src)
+    builder, layout = episodes.open_source(src)
     info = builder.info
     name = name or (f"{info.name}_{info.config_name}" if info.config_name else info.name)
-    splits = [(split, episodes.read_split(builder, split)) for split in info.splits]
+    splits = [(split, episodes.read_split(builder, split, layout)) for split in info.splits]
     bar = tqdm(total=episodes.num_episodes(builder), desc=f"{fmt} {name}", unit="episode", disable=not progress)
     with bar, output.staged_output(out) as tmp:
         if fmt == "rlds":
             from cast_jax.interop.rlds_export import write_rlds
 
-            written = write_rlds(tmp, name, str(info.version), splits, on_episode=bar.update,
-                                 description=f"{name} (cast_jax dataset {src}) in the Open X-Embodiment RLDS "
-                                             "conventions")
+            written = write_rlds(tmp, name, str(info.version), splits, on_episode=bar.update, layout=layout,
+                                 description=f"{name} (cast_jax {layout.kind} dataset {src}) in the Open "
+                                             "X-Embodiment RLDS conventions")
         else:
             from cast_jax.interop.lerobot_export import write_lerobot
 
-            written = write_lerobot(tmp, splits, fps=fps, on_episode=bar.update)
+            written = write_lerobot(tmp, splits, fps=fps, on_episode=bar.update, layout=layout)
     return Path(out) / written.relative_to(tmp)
 
 

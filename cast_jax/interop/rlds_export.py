@@ -1,20 +1,26 @@
 """A cast_jax dataset written in the Open X-Embodiment RLDS conventions, which Octo's and OpenVLA's loaders read.
 
 `OUT/NAME/VERSION` is a TFDS dataset (every split of the source) with, per episode (N observed steps, F later
-poses; `cast_jax.interop.episodes` says how each field is derived)::
+poses; `cast_jax.interop.episodes` says how each field is derived, for each source layout)::
 
     steps[t]:
-      observation/image     tfds Image   the encoded frame, as stored
-      observation/state     [3] f32      world-frame (x, y, yaw)
-      action                [2] f32      robot-frame delta to the next pose, waypoint-spacing units (x fwd, y left)
-      language_instruction  str          the episode's labels in turn
-      reward                f32          0 (a CAST episode has no task reward)
-      discount              f32          1
+      observation/image     tfds Image   the encoded frame, as stored (Bridge: its primary camera)
+      observation/state     [S] f32      CAST schema: world-frame (x, y, yaw); Bridge: the stored state
+      action                [D] f32      navigation: robot-frame delta to the next pose, waypoint-spacing units
+                                         (x fwd, y left); manipulation and Bridge: the stored action (7-D: 6
+                                         end-effector deltas + gripper)
+      language_instruction  str          CAST schema: the episode's labels in turn; Bridge: as stored
+      reward                f32          CAST schema: 0 (a CAST episode has no task reward); Bridge: as stored
+      discount              f32          CAST schema: 1; Bridge: as stored
       is_first, is_last     bool         step 0 / step N-1
-      is_terminal           bool         False: a cut or branched ending is not a terminal state
-    episode_metadata:       the CAST fields (episode_id, dataset_name, file_path, waypoint_spacing, branch,
+      is_terminal           bool         CAST schema: False (a cut or branched ending is not a terminal state);
+                                         Bridge: as stored
+    episode_metadata:       CAST schema: its fields (episode_id, dataset_name, file_path, waypoint_spacing, branch,
                             instructions, source_episode_id, source_start, branch_index, atomic_command,
-                            counterfactual_index) plus future_position [F, 2] and future_yaw [F]
+                            counterfactual_index) plus future_position [F, 2], future_yaw [F] and, manipulation,
+                            future_action [F, D]; Bridge: its fields (file_path, episode_id)
+
+So a manipulation export is read by cast_jax's own `bridge` standardizer too.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from cast_jax.interop.episodes import ExportEpisode, UnexportableError
+from cast_jax.interop.episodes import NAVIGATION, ExportEpisode, Layout, UnexportableError
 
 EPISODES_PER_SHARD = 64
 
@@ -49,20 +55,17 @@ def image_shape(encoded: bytes) -> tuple[int, int, int]:
     return height, width, 3
 
 
-def rlds_features(shape: tuple[int, int, int], encoding: str) -> Any:
+def rlds_features(shape: tuple[int, int, int], encoding: str, layout: Layout = NAVIGATION) -> Any:
     """The tfds FeaturesDict of the module docstring for frames of `shape` stored as `encoding`."""
     import tensorflow_datasets as tfds
 
-    from cast_jax.data import schema
-
-    cast_metadata = schema.episode_features()["episode_metadata"]
     scalar = lambda dtype: tfds.features.Scalar(dtype=dtype)
     step = tfds.features.FeaturesDict({
         "observation": tfds.features.FeaturesDict({
             "image": tfds.features.Image(shape=shape, dtype=np.uint8, encoding_format=encoding),
-            "state": tfds.features.Tensor(shape=(3,), dtype=np.float32),
+            "state": tfds.features.Tensor(shape=(layout.state_dim,), dtype=np.float32),
         }),
-        "action": tfds.features.Tensor(shape=(2,), dtype=np.float32),
+        "action": tfds.features.Tensor(shape=(layout.action_dim,), dtype=np.float32),
         "language_instruction": tfds.features.Text(),
         "reward": scalar(np.float32),
         "discount": scalar(np.float32),
@@ -70,42 +73,49 @@ def rlds_features(shape: tuple[int, int, int], encoding: str) -> Any:
         "is_last": scalar(np.bool_),
         "is_terminal": scalar(np.bool_),
     })
-    metadata = tfds.features.FeaturesDict({
-        **dict(cast_metadata.items()),
-        "future_position": tfds.features.Tensor(shape=(None, 2), dtype=np.float32),
-        "future_yaw": tfds.features.Tensor(shape=(None,), dtype=np.float32),
-    })
-    return tfds.features.FeaturesDict({"steps": tfds.features.Dataset(step), "episode_metadata": metadata})
+    features = {"steps": tfds.features.Dataset(step)}
+    metadata = layout.metadata_features()
+    if metadata:
+        features["episode_metadata"] = tfds.features.FeaturesDict(metadata)
+    return tfds.features.FeaturesDict(features)
 
 
-def rlds_example(episode: ExportEpisode) -> dict[str, Any]:
-    """The nested dict `rlds_features(...).encode_example` takes."""
+def rlds_example(episode: ExportEpisode, layout: Layout = NAVIGATION) -> dict[str, Any]:
+    """The nested dict `rlds_features(..., layout).encode_example` takes."""
     n = len(episode)
     steps = [
         {
             "observation": {"image": episode.images[t], "state": episode.states[t]},
             "action": episode.actions[t],
             "language_instruction": episode.instructions[t],
-            "reward": np.float32(0.0),
-            "discount": np.float32(1.0),
+            "reward": episode.rewards[t],
+            "discount": episode.discounts[t],
             "is_first": t == 0,
             "is_last": t == n - 1,
-            "is_terminal": False,
+            "is_terminal": bool(episode.terminals[t]),
         }
         for t in range(n)
     ]
-    metadata = {**episode.metadata, "future_position": episode.future_positions, "future_yaw": episode.future_yaws}
-    return {"steps": steps, "episode_metadata": metadata}
+    example = {"steps": steps}
+    if layout.cast_schema:
+        future = {"future_position": episode.future_positions, "future_yaw": episode.future_yaws}
+        if layout.kind == "manipulation":
+            future["future_action"] = episode.future_actions
+        example["episode_metadata"] = {**episode.metadata, **future}
+    elif episode.metadata:
+        example["episode_metadata"] = episode.metadata
+    return example
 
 
 def write_rlds(
     out: Path, name: str, version: str, splits: Iterable[tuple[str, Iterable[ExportEpisode]]], *,
-    description: str, on_episode: Callable[[], object] | None = None,
+    description: str, on_episode: Callable[[], object] | None = None, layout: Layout = NAVIGATION,
 ) -> Path:
     """Writes `OUT/name/version` a shard at a time (EPISODES_PER_SHARD episodes in memory); returns that directory.
 
     `splits`: (split name, its episodes) in order; the first observed frame fixes the image feature's shape
-    and encoding (UnexportableError naming the episode when a later frame differs). `on_episode()` runs after each.
+    and encoding (UnexportableError naming the episode when a later frame differs). `on_episode()` runs after each;
+    `layout`: the source's (`cast_jax.interop.episodes.Layout`), which sets the state, action and metadata features.
     """
     import tensorflow_datasets as tfds
     from tensorflow_datasets.core import sequential_writer
@@ -121,7 +131,7 @@ def write_rlds(
                 shape = image_shape(episode.images[0])
                 identity = tfds.core.DatasetIdentity(name=name, version=tfds.core.Version(version),
                                                      data_dir=str(directory), module_name=__name__)
-                features = rlds_features(shape, image_format(episode.images[0]))
+                features = rlds_features(shape, image_format(episode.images[0]), layout)
                 info = tfds.core.DatasetInfo(builder=identity, features=features, description=description)
                 writer = sequential_writer.SequentialWriter(info, EPISODES_PER_SHARD, overwrite=False)
             if split not in started:
@@ -129,10 +139,10 @@ def write_rlds(
                 started.add(split)
             shapes = {image_shape(image) for image in episode.images}
             if shapes != {shape}:
-                raise UnexportableError(f"episode {episode.metadata['episode_id']!r} (split {split}): frames of shape "
+                raise UnexportableError(f"episode {episode.name} (split {split}): frames of shape "
                                  f"{sorted(shapes - {shape})}; the dataset's are {shape} (an RLDS image feature has "
                                  "one shape)")
-            batch.append(rlds_example(episode))
+            batch.append(rlds_example(episode, layout))
             if len(batch) == EPISODES_PER_SHARD:
                 writer.add_examples({split: batch})  # one metadata write per shard, not per episode
                 batch = []

@@ -14,7 +14,7 @@ from cast_jax import cli
 from cast_jax.data import schema, testing
 from cast_jax.data.pipeline import DataPipeline
 from cast_jax.export_dataset import export, main
-from cast_jax.interop.episodes import NotACastDatasetError, UnexportableError
+from cast_jax.interop.episodes import UnexportableError
 
 OXE_STEP_KEYS = {"observation", "action", "language_instruction", "reward", "discount", "is_first", "is_last",
                  "is_terminal"}
@@ -119,13 +119,6 @@ def test_bad_input_is_refused_and_overwrites_nothing(branch_data, tmp_path, caps
     with pytest.raises(FileNotFoundError, match=r"no dataset_info.json there.*datasets below it: cast_sim"):
         export(str(branch_data.data_dir), str(tmp_path / "new"), "rlds")
     assert not (tmp_path / "new").exists()
-
-
-def test_a_dataset_of_another_layout_is_named(tmp_path):
-    bridge = testing.write_bridge_dataset(tmp_path / "bridge", [testing.bridge_episode(0, np.zeros((3, 7)), "pick")])
-    with pytest.raises(NotACastDatasetError, match=r"not a cast_jax dataset .* it lacks .*steps/is_observed"):
-        export(str(bridge), str(tmp_path / "out"), "rlds")
-    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("fmt", ["rlds", "lerobot"])
