@@ -7,6 +7,11 @@ Variants (``--config=atomic:VARIANT``):
           data: --config.data.source=rlds --config.data.data_dir=DIR --config.data.name=gnm/img96.
   tiny    a small model on 32 px synthetic frames: a few minutes on a CPU (command-following check).
   demo    tiny, trained for fewer steps: the atomic policy of python -m cast_jax.demo.
+  manip   the manipulation atomic policy (cast_jax.tasks.manip_atomic): one 7-D Bridge action per step,
+          conditioned on a subtask or move command (text encoder), MLP denoiser; trains on tabletop
+          demonstrations out of the box (data.source=tabletop), or a CAST-schema dataset with per-step
+          actions and atomic episodes (--config.data.source=rlds).
+  manip_tiny  manip at test size: 64 px frames, a small model, 48 demonstrations.
 """
 
 from __future__ import annotations
@@ -112,4 +117,39 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.eval_interval = 400
         c.save_interval = 400
         return c
-    raise ValueError(f"configs/atomic.py: unknown variant {variant!r}; expected: tiny, demo (or none)")
+    if variant in ("manip", "manip_tiny"):
+        c.task = "cast_jax.tasks.manip_atomic.ManipAtomicTask"
+        c.model = model_fields(input_size=(128, 128), image_size=(96, 96), context=2, horizon=1, action_dim=7,
+                               command_encoder="text", denoiser="mlp")
+        c.eval.batch_size = 256
+        c.data.source = "tabletop"  # tabletop (scripted demonstrations, built into cache_dir) | rlds
+        c.data.levels = "subtask,move"  # which per-step labels are commands (cast_jax.data.subtasks.LABEL_FIELDS)
+        c.data.tabletop = ml_collections.ConfigDict()
+        c.data.tabletop.episodes = 400
+        c.data.tabletop.val_episodes = 40
+        c.data.tabletop.seed = 0
+        c.data.tabletop.image_size = 128
+        if variant == "manip":
+            return c
+        c.model = model_fields(
+            encoder_width=0.25, encoder_depth=0.34, encoder_head_channels=128, input_size=(64, 64),
+            image_size=(64, 64), context=2, horizon=1, action_dim=7, embed_dim=64, fusion_layers=2, fusion_heads=4,
+            command_encoder="text", text_layers=1, denoiser="mlp", mlp_width=128, mlp_blocks=2, time_embed_dim=32)
+        c.data.tabletop.episodes, c.data.tabletop.val_episodes, c.data.tabletop.image_size = 48, 8, 64
+        c.data.shuffle_buffer = 5000
+        c.data.num_threads = 2
+        c.num_steps = 1000
+        c.batch_size = 64
+        c.eval.batch_size = 128
+        c.eval.num_batches = 2
+        c.log_interval = 50
+        c.eval_interval = 500
+        c.save_interval = 500
+        c.optimizer.lr = 1e-3
+        c.optimizer.warmup_steps = 50
+        c.optimizer.ema_decay = 0.99
+        c.checkpoint.keep_every = 0
+        c.metrics.tensorboard = False
+        return c
+    raise ValueError(f"configs/atomic.py: unknown variant {variant!r}; expected: tiny, demo, manip, manip_tiny "
+                     "(or none)")

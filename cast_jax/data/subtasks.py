@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import tensorflow_datasets as tfds
 
 from cast_jax import fs
-from cast_jax.data import rlds
+from cast_jax.data import rlds, schema
 from cast_jax.data.config import DataSource
 from cast_jax.errors import InputError
 
@@ -46,6 +46,8 @@ class LabeledEpisode:
       images: [T] encoded frames (`observation/image_0`, as the Bridge standardizer reads them).
       actions: [T, 7] float32 Bridge actions.
       subtasks, moves: [T] labels of each step.
+      states: [T, S] float32 `observation/state` (Bridge: x, y, z, roll, pitch, yaw, gripper), or None
+        where the layout has none.
     """
 
     file_path: str
@@ -55,9 +57,58 @@ class LabeledEpisode:
     actions: np.ndarray
     subtasks: tuple[str, ...]
     moves: tuple[str, ...]
+    states: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.images)
+
+    def labels(self, level: str) -> tuple[str, ...]:
+        """The per-step labels of `level` ("subtask" or "move")."""
+        if level not in LABEL_FIELDS:
+            raise ValueError(f"label level {level!r}: expected one of {LABEL_FIELDS}")
+        return self.subtasks if level == "subtask" else self.moves
+
+    def episode(self, dataset_name: str) -> schema.Episode:
+        """The whole episode in the CAST schema: its frames, actions and task; positions and yaws are the end
+        effector's (state x, y and yaw; zeros without states), metres per step 1 (actions are metric)."""
+        n = len(self)
+        positions = np.zeros((n, 2)) if self.states is None else self.states[:, :2]
+        yaws = np.zeros(n) if self.states is None else self.states[:, 5]
+        return schema.hindsight_episode(f"{self.file_path}/{self.episode_id}", dataset_name, list(self.images),
+                                        positions, yaws, (self.instruction,), 1.0, file_path=self.file_path,
+                                        actions=self.actions)
+
+
+def segments(labels: Sequence[str]) -> list[tuple[int, int, str]]:
+    """(start, end inclusive, label) of every maximal run of equal consecutive labels, in order; the starts
+    are the decision points."""
+    out: list[tuple[int, int, str]] = []
+    for t, label in enumerate(labels):
+        if out and out[-1][2] == label:
+            out[-1] = (out[-1][0], t, label)
+        else:
+            out.append((t, t, label))
+    return out
+
+
+def atomic_episodes(episode: LabeledEpisode, dataset_name: str,
+                    levels: Sequence[str] = LABEL_FIELDS) -> list[schema.Episode]:
+    """One atomic-branch episode per labeled segment of each level (its frames and actions, its label the
+    instruction and atomic command): what a manipulation atomic policy trains on."""
+    source = episode.episode(dataset_name)
+    return [schema.atomic_episode(source, start=start, end=end, command=label,
+                                  episode_id=f"{source.episode_id}/{level}{start}-{end}")
+            for level in levels for start, end, label in segments(episode.labels(level))]
+
+
+def write_atomic_dataset(sources: Sequence[DataSource], labels_path: str, data_dir: str, name: str,
+                         levels: Sequence[str] = LABEL_FIELDS) -> str:
+    """The atomic episodes (`atomic_episodes`) of Bridge-layout datasets as a CAST-schema RLDS dataset with
+    7-D actions, `data_dir/name/1.0.0`, one split per source (named by its split); returns its folder."""
+    splits = {source.split: (e for labeled in labeled_episodes(source, labels_path)
+                             for e in atomic_episodes(labeled, name, levels)) for source in sources}
+    return str(schema.write_episodes(data_dir, name, splits, action_dim=ACTION_DIM,
+                                     description="Atomic subtask and move segments of Bridge-layout episodes."))
 
 
 def read_labels(path: str) -> Labels:
@@ -118,6 +169,7 @@ def attach_labels(episode: Mapping[str, Any], labels: Labels) -> LabeledEpisode:
         images=tuple(steps["observation"]["image_0" if "image_0" in steps["observation"] else "image"]),
         actions=actions,
         subtasks=per_step["subtask"], moves=per_step["move"],
+        states=np.asarray(steps["observation"]["state"], np.float32) if "state" in steps["observation"] else None,
     )
 
 

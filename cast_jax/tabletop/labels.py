@@ -18,6 +18,16 @@ TURN_THRESHOLD = 0.2 * MAX_ROTATION
 _AXES = (("forward", "backward"), ("left", "right"), ("up", "down"))
 
 
+def _all_moves() -> tuple[str, ...]:
+    words = [(pos, neg, None) for pos, neg in _AXES]
+    combos = [" ".join(w for w in (a, b, c) if w) for a in words[0] for b in words[1] for c in words[2]]
+    return ("close gripper", "open gripper", *(f"move {c}" for c in combos if c), "rotate counterclockwise",
+            "rotate clockwise", "stop")
+
+
+MOVES: tuple[str, ...] = _all_moves()  # every label `move` can give
+
+
 def subtask(scene: Scene, goal: Goal, phase: str, held: str = "") -> str:
     """The subtask of a planner phase (see `planner.PHASES`); `held` names what a "drop" lets go of."""
     item = scene.item(goal.object).name
