@@ -5,6 +5,11 @@ Variants:
   tiny         small windows and splits for tests on 30-50 frame generated trajectories.
   demo         what python -m cast_jax.demo runs for nav:demo: windows of 12-28 frames (2.4-5.6 m).
   sim          what it runs for nav:sim: windows of 20-60 frames (4-12 m), as far as the benchmark's goals.
+  manip        manipulation: tabletop (Bridge-layout) demonstrations with their task and subtask labels; the
+               manipulation counterfactual prompt (prompts.MANIP_COUNTERFACTUAL_PROMPT) at every subtask
+               boundary, answered by the tabletop oracle (vlm.backend=tabletop_oracle, from src/scenes.json)
+               or a network VLM; the counterfactual actions come from a manipulation atomic policy
+               (--config=atomic:manip).
 
 Fields listed in `RESUMABLE_FIELDS` (cast_jax.augment.pipeline) may change between a run and its
 resume; every other field is recorded in DIR/manifest.json and must match.
@@ -82,4 +87,14 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.describe_every = 2
         c.window_min, c.window_max, c.windows_per_trajectory = 10, 30, 6
         return c
-    raise ValueError(f"unknown augment variant {variant!r}; known: nav, tiny, demo, sim")
+    if variant == "manip":
+        c.domain = "manip"  # only this variant has the field: navigation manifests stay as they were
+        # src: a tabletop dataset folder (python -m cast_jax.tabletop.dataset): tfds/<source_name>/1.0.0,
+        # embodied_features.json (per-step subtask labels), scenes.json (the tabletop oracle's truth).
+        c.source_name = "tabletop"
+        c.source_splits = "train,val"  # read in this order; the output's split is again by episode (val_fraction)
+        c.labels = ""  # "" = <src>/embodied_features.json
+        c.vlm.backend = "tabletop_oracle"
+        c.counterfactual_prefix = 8  # observed frames before the branch frame kept in a counterfactual episode
+        return c
+    raise ValueError(f"unknown augment variant {variant!r}; known: nav, tiny, demo, sim, manip")

@@ -4,7 +4,8 @@ dataset.
 
 ``--dry_run`` prints the VLM requests and estimated cost per stage (cast_jax.augment.estimate) and sends nothing.
 
-Stages and resumption: cast_jax.augment.pipeline. Prints one summary line per stage (with the rows this run
+Stages and resumption: cast_jax.augment.pipeline; for manipulation (--config=augment:manip, Bridge-layout
+episodes with subtask labels), cast_jax.augment.manip. Prints one summary line per stage (with the rows this run
 wrote and its seconds), the dataset's episodes and the VLM counters.
 """
 
@@ -17,7 +18,7 @@ from cast_jax.train.config_loading import config_from_args, split_config_args
 
 
 def main(argv: list[str]) -> int:
-    from cast_jax.augment import estimate, pipeline, remote
+    from cast_jax.augment import estimate, manip, pipeline, remote
 
     dry_run = "--dry_run" in argv
     spec, overrides, rest = split_config_args([a for a in argv if a != "--dry_run"])
@@ -25,12 +26,16 @@ def main(argv: list[str]) -> int:
         raise cli.UsageError(f"unknown arguments {rest}; expected --config=augment[:VARIANT], --config.a.b=value "
                              "and --dry_run")
     config = config_from_args(spec or "augment", overrides)
+    manipulation = config.get("domain", "nav") == "manip"
+    if dry_run and manipulation:
+        raise cli.UsageError("--dry_run estimates the navigation stages; a manipulation run asks one "
+                             "manip_counterfactual request per subtask boundary")
     remote_out = config.out
     with remote.staged(config) as (config, origin):  # a gs:// src / out: worked on in local staging folders
         if dry_run:
             print(estimate.describe(estimate.estimate(config)))
             return 0
-        summary = pipeline.run(config, origin)
+        summary = (manip.run if manipulation else pipeline.run)(config, origin)
     seconds, written = summary["seconds"], summary["rows_written"]
     for stage, counts in summary["stages"].items():
         print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in counts.items())

@@ -51,6 +51,11 @@ def check(config: ml_collections.ConfigDict) -> None:
     for field, ok, expected in checks:
         if not ok:
             raise ConfigError(f"--config.vlm.{field}={v[field]!r}: expected {expected}")
+    manipulation = config.get("domain", "nav") == "manip"
+    if v.backend in ("oracle", "noisy_oracle", "tabletop_oracle") and manipulation != (v.backend == "tabletop_oracle"):
+        raise ConfigError(f"--config.vlm.backend={v.backend!r}: the oracle of "
+                          + ("manipulation runs is tabletop_oracle" if manipulation else
+                             "navigation runs is oracle or noisy_oracle (tabletop_oracle answers augment:manip)"))
 
 
 def provider(config: ml_collections.ConfigDict) -> str:

@@ -197,3 +197,15 @@ def test_oracle_proposes_tasks_at_most_decision_points(scenes_root) -> None:
                 asked += 1
                 answered += bool(backend.answer([request])[0].answer["counterfactuals"])
     assert asked >= 40 and answered >= 0.8 * asked, (asked, answered)
+
+
+def test_each_domain_takes_its_own_oracle() -> None:
+    from cast_jax.augment import backends
+    from cast_jax.errors import ConfigError
+    from cast_jax.train.config_loading import config_from_args
+
+    backends.check(config_from_args("augment:manip", []))  # tabletop_oracle by default
+    with pytest.raises(ConfigError, match="the oracle of manipulation runs is tabletop_oracle"):
+        backends.check(config_from_args("augment:manip", [("vlm.backend", "oracle")]))
+    with pytest.raises(ConfigError, match="the oracle of navigation runs"):
+        backends.check(config_from_args("augment", [("vlm.backend", "tabletop_oracle")]))
