@@ -209,3 +209,17 @@ def test_each_domain_takes_its_own_oracle() -> None:
         backends.check(config_from_args("augment:manip", [("vlm.backend", "oracle")]))
     with pytest.raises(ConfigError, match="the oracle of navigation runs"):
         backends.check(config_from_args("augment", [("vlm.backend", "tabletop_oracle")]))
+
+
+def test_manip_runs_say_what_they_cannot_do(tmp_path: Path, capsys) -> None:
+    from cast_jax import cli
+    from cast_jax.augment.__main__ import main
+
+    assert cli.run(main, ["--config=augment:manip", "--dry_run"]) == cli.INPUT_ERROR_EXIT
+    assert "--dry_run estimates the navigation stages" in capsys.readouterr().err
+    args = ["--config=augment:manip", f"--config.src={tmp_path}", f"--config.out={tmp_path / 'out'}",
+            "--config.atomic_policy=nowhere"]
+    assert cli.run(main, args) == cli.INPUT_ERROR_EXIT
+    assert "tfds/tabletop/" in capsys.readouterr().err  # no demonstrations there
+    assert cli.run(main, [*args, "--config.counterfactual_actions=planner"]) == cli.INPUT_ERROR_EXIT
+    assert "draws its counterfactual actions from the atomic policy" in capsys.readouterr().err
