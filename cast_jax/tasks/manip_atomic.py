@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import shutil
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -105,14 +106,10 @@ class ManipAtomicTask(AtomicTask):
             demos = root / "demos"
             if not (demos / "scenes.json").is_file():
                 if demos.exists():  # an interrupted write
-                    import shutil
-
                     shutil.rmtree(demos)
                 write_dataset(demos, t.episodes, val_episodes=t.val_episodes, seed=t.seed, image_size=t.image_size)
             scratch = root / "atomic.partial"
             if scratch.exists():
-                import shutil
-
                 shutil.rmtree(scratch)
             splits = ["train"] + (["val"] if t.val_episodes else [])
             sources = [DataSource(name="tabletop", data_dir=str(demos / "tfds"), split=s, standardize="bridge")
