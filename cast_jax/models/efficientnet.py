@@ -3,11 +3,17 @@
 Mobile inverted bottlenecks (MBConv: expand 1x1 -> depthwise kxk -> squeeze-excite -> project 1x1) in the
 B0 layout, scaled by width and depth multipliers (B2 = 1.1 x 1.2). Trained from scratch; the parameter
 tree is not meant to load the ImageNet checkpoints (those use BatchNorm).
+
+The depthwise convolution is computed as a sum of k x k shifted, strided slices, each scaled by its tap's
+per-channel weight (`DepthwiseConv`): the same function and parameters as `nn.Conv(feature_group_count=C)`,
+equal up to float rounding. XLA's CPU backend runs grouped convolutions, and above all their gradients,
+one to two orders of magnitude slower than these elementwise taps.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import flax.linen as nn
@@ -57,6 +63,83 @@ class EfficientNetConfig:
         return math.ceil(r * self.depth)
 
 
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, tuple[int, int]]:
+    """(output size, (low, high) padding) of a "SAME" convolution along one axis (XLA's rule)."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return out, (total // 2, total - total // 2)
+
+
+def _taps(x: jax.Array, kernel: jax.Array, out_h: int, out_w: int, stride: int, offset: tuple[int, int] = (0, 0)
+          ) -> jax.Array:
+    """sum over (i, j) of x[:, offset + (i, j) + stride * (y, x)] * kernel[i, j]: x [N, H, W, C], kernel [k, k, C]."""
+    n, c, k = x.shape[0], x.shape[-1], kernel.shape[0]
+    out = None
+    for i in range(k):
+        for j in range(k):
+            a, b = offset[0] + i, offset[1] + j
+            tap = jax.lax.slice(x, (0, a, b, 0), (n, a + (out_h - 1) * stride + 1, b + (out_w - 1) * stride + 1, c),
+                                (1, stride, stride, 1))
+            out = tap * kernel[i, j] if out is None else out + tap * kernel[i, j]
+    return out
+
+
+def _padded(x: jax.Array, k: int, stride: int) -> tuple[jax.Array, int, int, tuple[int, int], tuple[int, int]]:
+    out_h, pad_h = same_padding(x.shape[1], k, stride)
+    out_w, pad_w = same_padding(x.shape[2], k, stride)
+    return jnp.pad(x, ((0, 0), pad_h, pad_w, (0, 0))), out_h, out_w, pad_h, pad_w
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def depthwise_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+    """"SAME" depthwise convolution, x [N, H, W, C], kernel [k, k, C] -> [N, H / stride, W / stride, C]
+    (`lax.conv_general_dilated` with feature_group_count=C), as k * k shifted taps; the gradients are taps too."""
+    padded, out_h, out_w, _, _ = _padded(x, kernel.shape[0], stride)
+    return _taps(padded, kernel, out_h, out_w, stride)
+
+
+def _depthwise_fwd(x, kernel, stride):
+    padded, out_h, out_w, _, _ = _padded(x, kernel.shape[0], stride)
+    return _taps(padded, kernel, out_h, out_w, stride), (x, kernel)
+
+
+def _depthwise_bwd(stride, residuals, g):
+    x, kernel = residuals
+    k = kernel.shape[0]
+    padded, out_h, out_w, pad_h, pad_w = _padded(x, k, stride)
+    n, c = x.shape[0], x.shape[-1]
+    grad_kernel = jnp.stack([jnp.stack([
+        jnp.sum(jax.lax.slice(padded, (0, i, j, 0), (n, i + (out_h - 1) * stride + 1, j + (out_w - 1) * stride + 1, c),
+                              (1, stride, stride, 1)) * g, axis=(0, 1, 2))
+        for j in range(k)]) for i in range(k)])
+    # d x: the cotangent dilated by the stride and padded by k - 1, correlated with the flipped kernel.
+    hp, wp = padded.shape[1:3]
+    zero = jnp.zeros((), g.dtype)
+    dilated = jax.lax.pad(g, zero, ((0, 0, 0), (k - 1, hp - (out_h - 1) * stride - 1, stride - 1),
+                                    (k - 1, wp - (out_w - 1) * stride - 1, stride - 1), (0, 0, 0)))
+    grad_x = _taps(dilated, kernel[::-1, ::-1], x.shape[1], x.shape[2], 1, offset=(pad_h[0], pad_w[0]))
+    return grad_x, grad_kernel
+
+
+depthwise_conv.defvjp(_depthwise_fwd, _depthwise_bwd)
+
+
+class DepthwiseConv(nn.Module):
+    """[N, H, W, C] -> [N, H / stride, W / stride, C], "SAME" padding, no bias: each channel convolved with its
+    own k x k filter. Parameters as `nn.Conv(C, (k, k), feature_group_count=C, use_bias=False)` (kernel
+    [k, k, 1, C], same initializer), computed by `depthwise_conv` (see the module docstring)."""
+
+    kernel_size: int
+    stride: int = 1
+    kernel_init: nn.initializers.Initializer = nn.initializers.lecun_normal()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, c = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", self.kernel_init, (k, k, 1, c), jnp.float32)
+        return depthwise_conv(x, kernel[:, :, 0].astype(x.dtype), self.stride)
+
+
 def _norm(groups: int, channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(num_groups=math.gcd(groups, channels))
 
@@ -79,8 +162,7 @@ class MBConv(nn.Module):
             h = nn.Conv(c_in * self.expand, (1, 1), use_bias=False, name="expand")(h)
             h = nn.swish(_norm(self.groups, h.shape[-1])(h))
         c_mid = h.shape[-1]
-        h = nn.Conv(c_mid, (self.kernel, self.kernel), strides=self.stride, feature_group_count=c_mid,
-                    use_bias=False, name="depthwise")(h)
+        h = DepthwiseConv(self.kernel, self.stride, name="depthwise")(h)
         h = nn.swish(_norm(self.groups, c_mid)(h))
         squeeze = h.mean(axis=(1, 2), keepdims=True)
         squeeze = nn.swish(nn.Conv(max(1, int(c_in * self.se_ratio)), (1, 1), name="se_reduce")(squeeze))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cast_jax.models import atomic, diffusion
-from cast_jax.models.efficientnet import EfficientNet, EfficientNetConfig
+from cast_jax.models.efficientnet import DepthwiseConv, EfficientNet, EfficientNetConfig
 
 from .conftest import tiny_model_config
 
@@ -35,6 +35,27 @@ def test_efficientnet_b0_and_b2_sizes():
     out = jax.eval_shape(lambda: EfficientNet(EfficientNetConfig.named("b0")).init_with_output(
         jax.random.key(0), jnp.zeros((3, 96, 96, 3)))[0])
     assert out.shape == (3, 1280)
+
+
+@pytest.mark.parametrize("shape, kernel, stride", [((3, 16, 16, 8), 3, 1), ((2, 9, 7, 16), 3, 2),
+                                                    ((2, 8, 8, 6), 5, 2), ((2, 2, 2, 12), 5, 1), ((1, 3, 5, 4), 5, 2)])
+def test_depthwise_conv_is_the_grouped_convolution(shape, kernel, stride):
+    # The shifted-taps depthwise convolution (and its custom gradient) is nn.Conv with one group per channel:
+    # the same parameters from the same key, the same outputs and gradients up to float rounding.
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.key(0), shape)
+    taps = DepthwiseConv(kernel, stride)
+    grouped = nn.Conv(shape[-1], (kernel, kernel), strides=stride, feature_group_count=shape[-1], use_bias=False)
+    params = taps.init(jax.random.key(1), x)["params"]
+    jax.tree.map(np.testing.assert_array_equal, params, grouped.init(jax.random.key(1), x)["params"])
+    target = jax.random.normal(jax.random.key(2), jax.eval_shape(lambda: grouped.apply({"params": params}, x)).shape)
+    loss = lambda module: lambda p, x: jnp.sum((module.apply({"params": p}, x) - target) ** 2)
+    np.testing.assert_allclose(taps.apply({"params": params}, x), grouped.apply({"params": params}, x),
+                               rtol=1e-5, atol=1e-5)
+    got = jax.jit(jax.grad(loss(taps), argnums=(0, 1)))(params, x)
+    want = jax.grad(loss(grouped), argnums=(0, 1))(params, x)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), got, want)
 
 
 @pytest.mark.parametrize("overrides", [{}, {"denoiser": "mlp"}, {"command_encoder": "text"}])
