@@ -100,6 +100,10 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.actions.order = "reverse_step_major"
         # A turn's far end spreads over many bins, a stop's sits in one: argmax picks the stop (decode.RULES).
         c.actions.decoding = "median"
+        # A counterfactual trains on its branch frame and the frame before it (whose chunk is the branch's motion
+        # from its second step on), not on the prefix: on v7 data this raised the validation steerability probe
+        # from 0.21 to 0.32 (counterfactual branch 0.14 -> 0.35) at 4000 steps (closed loop unchanged: 0-2/27).
+        c.data.counterfactual_label_frames = 1
         c.num_steps = 4000
         c.eval_interval = 1000
         c.save_interval = 1000
