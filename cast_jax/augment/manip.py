@@ -287,7 +287,7 @@ def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None)
                           f"(horizon {policy.config.horizon}, {policy.config.action_dim}-D actions); train one with "
                           "--config=atomic:manip")
     out.mkdir(parents=True, exist_ok=True)
-    pipeline._write_json(out / pipeline.MANIFEST, expected)
+    pipeline.write_json(out / pipeline.MANIFEST, expected)
     logs = {stage: RowLog(out / pipeline.ROWS_DIR / f"{stage}.jsonl") for stage in STAGES}
     guard = CostGuard(config.vlm.max_cost_usd)
     vlm_backend = backends.make(config, src, out / pipeline.ANSWERS_DIR, guard)
@@ -305,7 +305,7 @@ def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None)
             stage(ctx)
             seconds[name] = time.perf_counter() - start
             if vlm.failed > failed:
-                raise pipeline._unanswered(store, name, vlm.failed - failed)
+                raise pipeline.unanswered(store, name, vlm.failed - failed)
         start = time.perf_counter()
         counts = write(ctx)
         seconds["write"], start = time.perf_counter() - start, time.perf_counter()

@@ -115,7 +115,8 @@ def check_output(out: Path, expected: dict[str, Any]) -> bool:
     return True
 
 
-def _write_json(path: Path, value: Any) -> None:
+def write_json(path: Path, value: Any) -> None:
+    """Writes `value` as sorted, indented JSON through a temporary file, so a killed run leaves no half file."""
     tmp = path.with_suffix(".tmp")
     with tmp.open("w") as f:
         f.write(json.dumps(value, indent=2, sort_keys=True) + "\n")
@@ -142,7 +143,7 @@ def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None)
     check_output(out, expected)
     action_source = actions.make_source(config)  # RunNotFoundError: a missing atomic run, or not an atomic run
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / MANIFEST, expected)
+    write_json(out / MANIFEST, expected)
 
     logs = {stage: RowLog(out / ROWS_DIR / f"{stage}.jsonl") for stage in stages.STAGES}
     guard = CostGuard(config.vlm.max_cost_usd)
@@ -161,7 +162,7 @@ def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None)
             with _timed(seconds, name):
                 stage(ctx)
             if vlm.failed > failed:
-                raise _unanswered(store, name, vlm.failed - failed)
+                raise unanswered(store, name, vlm.failed - failed)
         with _timed(seconds, "write"):
             counts = write.write(ctx)
         with _timed(seconds, "report"):
@@ -172,7 +173,7 @@ def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None)
     return summary
 
 
-def _unanswered(store: AnswerStore, stage: str, count: int) -> RequestsFailed:
+def unanswered(store: AnswerStore, stage: str, count: int) -> RequestsFailed:
     """The error that ends a run whose stage left requests unanswered (after finishing all the others)."""
     records = [r for r in store.outstanding_failures() if r["stage"] == stage]
     kinds = collections.Counter(str(r["kind"]) for r in records)
