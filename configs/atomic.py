@@ -53,6 +53,24 @@ def model_fields(**overrides) -> ml_collections.ConfigDict:
     return m
 
 
+def cpu_run(c: ml_collections.ConfigDict, *, num_steps: int, eval_batch_size: int) -> None:
+    """The trainer fields of a small run on a few CPU cores (the tiny and manip_tiny variants)."""
+    c.data.shuffle_buffer = 5000
+    c.data.num_threads = 2
+    c.num_steps = num_steps
+    c.batch_size = 64
+    c.eval.batch_size = eval_batch_size
+    c.eval.num_batches = 2
+    c.log_interval = 50
+    c.eval_interval = 500
+    c.save_interval = 500
+    c.optimizer.lr = 1e-3
+    c.optimizer.warmup_steps = 50
+    c.optimizer.ema_decay = 0.99
+    c.checkpoint.keep_every = 0
+    c.metrics.tensorboard = False
+
+
 def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c = common.trainer_config(task="cast_jax.tasks.atomic.AtomicTask", num_steps=100_000, batch_size=256, lr=1e-4)
     c.optimizer.ema_decay = 0.999
@@ -94,20 +112,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.data.sim.num_trajectories = 120
         c.data.sim.val_trajectories = 30
         c.data.sim.image_size = 32
-        c.data.shuffle_buffer = 5000
-        c.data.num_threads = 2
-        c.num_steps = 1500
-        c.batch_size = 64
-        c.eval.batch_size = 120
-        c.eval.num_batches = 2
-        c.log_interval = 50
-        c.eval_interval = 500
-        c.save_interval = 500
-        c.optimizer.lr = 1e-3
-        c.optimizer.warmup_steps = 50
-        c.optimizer.ema_decay = 0.99
-        c.checkpoint.keep_every = 0
-        c.metrics.tensorboard = False
+        cpu_run(c, num_steps=1500, eval_batch_size=120)
         return c
     if variant == "demo":  # what python -m cast_jax.demo trains to draw its counterfactual actions
         c = get_config("tiny")
@@ -136,20 +141,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
             image_size=(64, 64), context=2, horizon=1, action_dim=7, embed_dim=64, fusion_layers=2, fusion_heads=4,
             command_encoder="text", text_layers=1, denoiser="mlp", mlp_width=128, mlp_blocks=2, time_embed_dim=32)
         c.data.tabletop.episodes, c.data.tabletop.val_episodes, c.data.tabletop.image_size = 48, 8, 64
-        c.data.shuffle_buffer = 5000
-        c.data.num_threads = 2
-        c.num_steps = 1000
-        c.batch_size = 64
-        c.eval.batch_size = 128
-        c.eval.num_batches = 2
-        c.log_interval = 50
-        c.eval_interval = 500
-        c.save_interval = 500
-        c.optimizer.lr = 1e-3
-        c.optimizer.warmup_steps = 50
-        c.optimizer.ema_decay = 0.99
-        c.checkpoint.keep_every = 0
-        c.metrics.tensorboard = False
+        cpu_run(c, num_steps=1000, eval_batch_size=128)
         return c
     raise ValueError(f"configs/atomic.py: unknown variant {variant!r}; expected: tiny, demo, manip, manip_tiny "
                      "(or none)")
