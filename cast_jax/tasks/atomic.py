@@ -149,6 +149,13 @@ class AtomicTask:
                                             description="cast_jax atomic policy: synthetic worlds")
         return str(data_dir), SIM_DATASET
 
+    data_kind = "atomic data"  # what a data error names
+
+    def pipeline_config(self, *, data_dir: str, name: str, split: str, batch_size: int, augment: bool):
+        """The input pipeline's config for one split of this task's data (subclasses read other layouts)."""
+        return atomic_pipeline_config(self.config, self.model_config, data_dir=data_dir, name=name, split=split,
+                                      batch_size=batch_size, augment=augment)
+
     def pipeline(self, split: str, batch_size: int, *, seed: int, process_index: int = 0, process_count: int = 1,
                  train: bool = True, augment: bool = False, metadata: bool = False):
         """A DataPipeline of atomic samples (see the module docstring); `train=False`: one ordered pass,
@@ -158,14 +165,13 @@ class AtomicTask:
         if self.statistics is None and split != self.config.data.train_split:
             self.normalization()  # normalization comes from the training split only
         data_dir, name = self.data_dir()
-        config = atomic_pipeline_config(self.config, self.model_config, data_dir=data_dir, name=name, split=split,
-                                        batch_size=batch_size, augment=augment)
-        config = dataclasses.replace(config, seed=seed)
+        config = dataclasses.replace(self.pipeline_config(data_dir=data_dir, name=name, split=split,
+                                                          batch_size=batch_size, augment=augment), seed=seed)
         try:
             pipeline = DataPipeline(config, process_index=process_index, process_count=process_count, train=train,
                                     statistics=(self.statistics or {}).get("groups"), metadata=metadata)
         except (ValueError, FileNotFoundError) as e:  # bad records, missing datasets, splits or commands
-            raise ConfigError(f"atomic data ({name!r} in {data_dir}, split {split!r}): {e}") from e
+            raise ConfigError(f"{self.data_kind} ({name!r} in {data_dir}, split {split!r}): {e}") from e
         if self.statistics is None:
             self.statistics = pipeline.statistics_json()
             self._normalizations = {name: pipeline.normalization(0)}  # one statistics group: every source's map

@@ -119,25 +119,11 @@ class ManipAtomicTask(AtomicTask):
             scratch.rename(final)
         return str(final), TABLETOP_DATASET
 
-    def pipeline(self, split: str, batch_size: int, *, seed: int, process_index: int = 0, process_count: int = 1,
-                 train: bool = True, augment: bool = False, metadata: bool = False):
-        from cast_jax.data.pipeline import DataPipeline
+    data_kind = "manipulation atomic data"
 
-        if self.statistics is None and split != self.config.data.train_split:
-            self.normalization()
-        data_dir, name = self.data_dir()
-        config = manip_pipeline_config(self.config, self.model_config, data_dir=data_dir, name=name, split=split,
-                                       batch_size=batch_size, augment=augment)
-        config = dataclasses.replace(config, seed=seed)
-        try:
-            pipeline = DataPipeline(config, process_index=process_index, process_count=process_count, train=train,
-                                    statistics=(self.statistics or {}).get("groups"), metadata=metadata)
-        except (ValueError, FileNotFoundError) as e:
-            raise ConfigError(f"manipulation atomic data ({name!r} in {data_dir}, split {split!r}): {e}") from e
-        if self.statistics is None:
-            self.statistics = pipeline.statistics_json()
-            self._normalizations = {name: pipeline.normalization(0)}
-        return pipeline
+    def pipeline_config(self, *, data_dir: str, name: str, split: str, batch_size: int, augment: bool):
+        return manip_pipeline_config(self.config, self.model_config, data_dir=data_dir, name=name, split=split,
+                                     batch_size=batch_size, augment=augment)
 
     def _stream(self, split: str, batch_size: int, seed: int, process_index: int, process_count: int,
                 train: bool):
