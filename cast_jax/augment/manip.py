@@ -27,7 +27,6 @@ from __future__ import annotations
 import collections
 import io
 import json
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -42,7 +41,7 @@ from cast_jax.augment.stages import Context, _ask, derived_seed
 from cast_jax.augment.vlm import AnswerStore, CachedBackend, label_correctness
 from cast_jax.augment.vlm.base import MANIP_STAGES
 from cast_jax.augment.vlm.pricing import CostGuard
-from cast_jax.augment.write import COUNTS_FILE, SCRATCH_DIR, TFDS_DIR, val_trajectories
+from cast_jax.augment.write import TFDS_DIR, write_dataset
 from cast_jax.data import schema
 from cast_jax.data.config import DataSource
 from cast_jax.data.subtasks import LabeledEpisode, SubtaskLabelError, atomic_episodes, labeled_episodes, segments
@@ -210,24 +209,9 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
 
 def write(ctx: Context) -> dict[str, int]:
     """The dataset ``<out>/tfds/<name>/1.0.0`` unless it is already there; its episode counts."""
-    final, scratch = ctx.out / TFDS_DIR, ctx.out / SCRATCH_DIR
-    if final.exists():
-        return json.loads((final / COUNTS_FILE).read_text())
-    if scratch.exists():
-        shutil.rmtree(scratch)
-    by_episode = episodes(ctx)
-    val = val_trajectories(sorted(by_episode), ctx.config.seed, ctx.config.val_fraction)
-    split_episodes = {"train": [e for k, eps in by_episode.items() if k not in val for e in eps],
-                      "val": [e for k, eps in by_episode.items() if k in val for e in eps]}
-    schema.write_episodes(scratch, ctx.config.name, {k: v for k, v in split_episodes.items() if v},
-                          action_dim=ACTION_DIM, description="CAST manipulation augmentation (cast_jax.augment): "
-                          "original, counterfactual and atomic episodes with per-step actions.")
-    counts = {split: len(eps) for split, eps in split_episodes.items()}
-    counts.update(collections.Counter(e.branch.label for eps in split_episodes.values() for e in eps))
-    counts = dict(sorted(counts.items()))
-    (scratch / COUNTS_FILE).write_text(json.dumps(counts, indent=2) + "\n")
-    scratch.rename(final)
-    return counts
+    return write_dataset(ctx, lambda: episodes(ctx), action_dim=ACTION_DIM,
+                         description="CAST manipulation augmentation (cast_jax.augment): original, counterfactual "
+                                     "and atomic episodes with per-step actions.")
 
 
 def _accuracy(flags: list[bool | None]) -> dict[str, Any] | None:

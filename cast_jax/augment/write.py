@@ -11,6 +11,7 @@ import collections
 import hashlib
 import json
 import shutil
+from collections.abc import Callable
 
 import ml_collections
 import numpy as np
@@ -74,18 +75,26 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
 
 def write(ctx: Context) -> dict[str, int]:
     """Writes the dataset unless it is already there; returns its episode counts per split and branch."""
+    return write_dataset(ctx, lambda: episodes(ctx), description="CAST augmentation (cast_jax.augment): hindsight, "
+                         "counterfactual and atomic episodes.")
+
+
+def write_dataset(ctx: Context, make_episodes: Callable[[], dict[str, list[schema.Episode]]], *, description: str,
+                  **schema_kwargs) -> dict[str, int]:
+    """``<out>/tfds/<name>/1.0.0`` from `make_episodes()` ({trajectory: episodes}, called only when the dataset is
+    not there yet), split by trajectory; its episode counts per split and branch. `schema_kwargs` go to
+    `schema.write_episodes` (e.g. `action_dim`)."""
     final, scratch = ctx.out / TFDS_DIR, ctx.out / SCRATCH_DIR
     if final.exists():
         return json.loads((final / COUNTS_FILE).read_text())
     if scratch.exists():  # left by an interrupted write of this run
         shutil.rmtree(scratch)
-    by_trajectory = episodes(ctx)
+    by_trajectory = make_episodes()
     val = val_trajectories(sorted(by_trajectory), ctx.config.seed, ctx.config.val_fraction)
     splits = {"train": [e for t, eps in by_trajectory.items() if t not in val for e in eps],
               "val": [e for t, eps in by_trajectory.items() if t in val for e in eps]}
     schema.write_episodes(scratch, ctx.config.name, {k: v for k, v in splits.items() if v},
-                          description="CAST augmentation (cast_jax.augment): hindsight, counterfactual and "
-                                      "atomic episodes.")
+                          description=description, **schema_kwargs)
     counts = {split: len(eps) for split, eps in splits.items()}
     counts.update(collections.Counter(e.branch.label for eps in splits.values() for e in eps))
     counts = dict(sorted(counts.items()))  # the order a rerun reads back from the file
