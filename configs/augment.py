@@ -37,6 +37,9 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.window_max = 30  # ... and at most
     c.windows_per_trajectory = 4  # random windows drawn per trajectory (repeats are drawn once)
 
+    # Decision points (where counterfactual branches start): every atomic segment's start (0, the paper's), or also
+    # every k-th frame inside a segment (k > 0; the executed command there is the rest of the segment's motion).
+    c.decision_stride = 0
     c.counterfactual_prefix = -1  # observed frames before the branch; -1 = from the window start
     # Source poses kept (unobserved, no image) after each hindsight window and atomic segment, so the chunks of
     # their last frames are the motion that followed (up to this many steps), not padding; 0 = none.

@@ -61,6 +61,7 @@ def estimate(config: ml_collections.ConfigDict) -> dict[str, Any]:
                 raise
             continue
         frames += len(traj)
+        ctx.trajectories[traj.id] = traj
         segments = decompose(traj.positions, traj.yaws, waypoint_spacing=traj.spacing)
         ctx.segments[traj.id] = [Segment(s.start, s.end, s.command) for s in segments]
         image = traj.image(0)  # every frame of a trajectory has the same size: one image stands for all
@@ -77,10 +78,10 @@ def estimate(config: ml_collections.ConfigDict) -> dict[str, Any]:
                 continue
             out["filter"].add(prompts.filter_request(TYPICAL_INSTRUCTIONS, [s.command for s in window], ref),
                               estimator)
-            for i, segment in enumerate(window):
+            for point in stages.decision_points(ctx, traj.id, start, end):
                 out["counterfactual"].add(prompts.counterfactual_request(
-                    image, [s.command for s in window[:i]], TYPICAL_INSTRUCTIONS, segment.command,
-                    {"trajectory": traj.id, "frame": segment.start}), estimator)
+                    image, point.before, TYPICAL_INSTRUCTIONS, point.executed,
+                    {"trajectory": traj.id, "frame": point.frame}), estimator)
     return {"stages": {s: dataclasses.asdict(e) for s, e in out.items()}, "trajectories": len(ctx.segments),
             "frames": frames, "backend": config.vlm.backend, "model": backends.model(config),
             "mode": config.vlm.mode, "price": dataclasses.asdict(estimator.price)}

@@ -39,6 +39,9 @@ RESUMABLE_FIELDS: tuple[str, ...] = (
     "out", "progress", "vlm.batch_size", "vlm.api_key_file", "vlm.max_cost_usd", "vlm.concurrency", "vlm.rpm",
     "vlm.tpm", "vlm.max_attempts", "vlm.retry_base_s", "vlm.max_reasks", "vlm.timeout_s", "vlm.poll_s",
     "vlm.price_input_per_mtok", "vlm.price_output_per_mtok")
+# Fields added after folders were made without them: the manifest records one only where it differs from this
+# value, which is what the older folders ran with, so they still resume.
+LATER_FIELDS: dict[str, Any] = {"decision_stride": 0}
 
 
 class OutputFolderError(InputError, FileExistsError):
@@ -58,6 +61,7 @@ def check_config(c: ml_collections.ConfigDict) -> None:
         ("windows_per_trajectory", c.windows_per_trajectory >= 1, ">= 1"),
         ("counterfactual_prefix", c.counterfactual_prefix >= -1, ">= 0, or -1 for the window start"),
         ("future_steps", c.future_steps >= 0, ">= 0"),
+        ("decision_stride", c.decision_stride >= 0, ">= 0 (0: segment starts only)"),
         ("val_fraction", 0.0 <= c.val_fraction < 1.0, "in [0, 1)"),
     ]
     for field, ok, expected in checks:
@@ -81,6 +85,9 @@ def manifest(config: ml_collections.ConfigDict, src: Path, found: list[tuple[str
         for key in parents:
             node = node[key]
         node.pop(leaf)
+    for field, value in LATER_FIELDS.items():
+        if fields.get(field) == value:
+            fields.pop(field)
     return {"format": MANIFEST_FORMAT, "config": fields, "src": str(src),
             "trajectories": [traj_id for traj_id, _ in found]}
 

@@ -16,7 +16,7 @@ from typing import Any
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
 from cast_jax.augment import figures
 from cast_jax.augment.information import Sample, bound, episode_samples
-from cast_jax.augment.stages import Context, window_segments
+from cast_jax.augment.stages import Context, decision_points
 from cast_jax.augment.vlm import STAGES as VLM_STAGES
 from cast_jax.augment.write import counterfactual_start
 
@@ -44,7 +44,7 @@ def _samples(ctx: Context) -> dict[str, list[Sample]]:
     counterfactual's prefix carries the executed commands, its branch frame the new one); and
     "after_branch_frames_only", "after" less the counterfactual prefixes (how much they take away)."""
     def observed(traj_id: str, start: int, end: int) -> list[tuple[tuple[str, int], str]]:
-        return [((traj_id, s.start), s.command.value) for s in window_segments(ctx, traj_id, start, end)]
+        return [((traj_id, p.frame), p.executed.value) for p in decision_points(ctx, traj_id, start, end)]
 
     hindsight = [sample for row in ctx.logs["filter"].rows()
                  if row["status"] == "kept" and row["trajectory"] in ctx.trajectories

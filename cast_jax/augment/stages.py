@@ -19,10 +19,10 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cast_jax.atomic_commands import ATOMIC_COMMANDS, AtomicCommand
+from cast_jax.atomic_commands import ATOMIC_COMMANDS, AtomicCommand, command_for_motion
 from cast_jax.augment import prompts
 from cast_jax.augment.actions import ActionSource
-from cast_jax.augment.decompose import Segment, chunk_band, decompose
+from cast_jax.augment.decompose import Segment, chunk_band, comparable_distance, decompose
 from cast_jax.augment.ingest import BadInputTrajectory, Trajectory, read
 from cast_jax.augment.rows import RowLog
 from cast_jax.augment.vlm import CachedBackend, VLMRequest, label_correctness
@@ -166,6 +166,40 @@ def window_segments(ctx: Context, traj_id: str, start: int, end: int) -> list[Se
     return [s for s in ctx.segments[traj_id] if s.start >= start and s.end <= end]
 
 
+@dataclasses.dataclass(frozen=True)
+class DecisionPoint:
+    """A frame where counterfactual branches start: the command the robot executed from it, and the window's
+    commands before it (the counterfactual prompt's history)."""
+
+    frame: int
+    executed: AtomicCommand
+    before: tuple[AtomicCommand, ...]
+
+
+def decision_points(ctx: Context, traj_id: str, start: int, end: int) -> list[DecisionPoint]:
+    """The decision points of window start..end: every segment's start and, with `decision_stride` k > 0, every
+    k-th frame after it inside the segment (at least 2 steps before its end).
+
+    A frame inside a segment executes the rest of the segment's motion, labeled by the same bands
+    (`command_for_motion`): odometry alone, so this holds for real data too. Segment starts alone leave the frames
+    between them, e.g. all but the first of a long halt in front of an object, without any branch: there the data
+    only ever shows the executed motion, whatever the instruction.
+    """
+    traj, stride = ctx.trajectories[traj_id], ctx.config.decision_stride
+    points: list[DecisionPoint] = []
+    before: list[AtomicCommand] = []
+    for segment in window_segments(ctx, traj_id, start, end):
+        points.append(DecisionPoint(segment.start, segment.command, tuple(before)))
+        before.append(segment.command)
+        for frame in range(segment.start + stride, segment.end - 1, stride) if stride > 0 else ():
+            distance = float(np.hypot(*(traj.positions[segment.end] - traj.positions[frame])))
+            command = command_for_motion(traj.yaws[segment.end] - traj.yaws[frame],
+                                         comparable_distance(distance, traj.spacing))
+            if command is not None:
+                points.append(DecisionPoint(frame, command, tuple(before)))
+    return points
+
+
 def filter_stage(ctx: Context) -> None:
     """The VLM keeps the instructions that fit the window's atomic commands (or corrects them)."""
     log, pending = ctx.logs["filter"], []
@@ -196,22 +230,21 @@ def filter_stage(ctx: Context) -> None:
 
 
 def counterfactual(ctx: Context) -> None:
-    """Alternatives at every decision point (segment start) of every kept window."""
+    """Alternatives at every decision point (`decision_points`) of every kept window."""
     log, pending = ctx.logs["counterfactual"], []
     for row in ctx.logs["filter"].rows():
         if row["status"] != "kept" or row["trajectory"] not in ctx.trajectories:
             continue
         traj = ctx.trajectories[row["trajectory"]]
-        segments = window_segments(ctx, traj.id, row["start"], row["end"])
-        for i, segment in enumerate(segments):
-            key = f"{row['key']}:{segment.start}"
+        for point in decision_points(ctx, traj.id, row["start"], row["end"]):
+            key = f"{row['key']}:{point.frame}"
             if key in log:
                 continue
-            ref = {"trajectory": traj.id, "frame": segment.start}
-            request = prompts.counterfactual_request(traj.image(segment.start), [s.command for s in segments[:i]],
-                                                     row["kept"], segment.command, ref)
+            ref = {"trajectory": traj.id, "frame": point.frame}
+            request = prompts.counterfactual_request(traj.image(point.frame), point.before, row["kept"],
+                                                     point.executed, ref)
             pending.append((key, request, {"trajectory": traj.id, "window": [row["start"], row["end"]],
-                                           "frame": segment.start, "executed": segment.command.value,
+                                           "frame": point.frame, "executed": point.executed.value,
                                            "instructions": row["kept"]}))
 
     def finish(row: dict[str, Any], response: Any) -> dict[str, Any]:
@@ -238,22 +271,30 @@ def actions(ctx: Context) -> None:
     """The action source's chunk for each proposed command (`cast_jax.augment.actions`); a chunk outside the
     command's band is rejected ("outside_band"), as is a planner motion that would collide ("collision").
 
-    Each row is drawn alone with a seed derived from its key, so a rerun draws the same chunk.
+    Each (trajectory, frame, command) is drawn once, alone, with a seed derived from it, however many windows
+    propose that command at that frame (overlapping windows share decision points): the same observation and
+    command get the same chunk, and a rerun draws the same chunks.
     """
     log = ctx.logs["actions"]
+    drawn = {(r["trajectory"], r["frame"], r["command"]): r for r in log.rows()}
     todo = [(f"{row['key']}:{pair['index']}", row, pair) for row in ctx.logs["counterfactual"].rows()
             if row["trajectory"] in ctx.trajectories for pair in row["pairs"]]
     todo = [item for item in todo if item[0] not in log]
     for key, row, pair in ctx.progress(todo, "actions"):
         traj, b = ctx.trajectories[row["trajectory"]], row["frame"]
-        chunk = ctx.actions(traj, b, pair["command"], derived_seed(ctx.config.seed, "action", key))
-        band = -1 if chunk is None else int(chunk_band(chunk, xp=np))
-        kept = band == ATOMIC_COMMANDS.index(pair["command"])
-        pose = np.array([*traj.positions[b], traj.yaws[b]])
-        log.append([{
-            "key": key, "trajectory": traj.id, "window": row["window"], "frame": b, "index": pair["index"],
-            "command": pair["command"], "instruction": pair["instruction"], "correct": pair["correct"],
-            "band": ATOMIC_COMMANDS[band] if band >= 0 else "", "status": "kept" if kept else "rejected",
-            "reason": "" if kept else ("collision" if chunk is None else "outside_band"),
-            "poses": chunk_to_poses(chunk, pose, traj.spacing).tolist() if kept else None,
-        }])
+        draw = (traj.id, b, pair["command"])
+        if draw in drawn:
+            outcome = {k: drawn[draw][k] for k in ("band", "status", "reason", "poses")}
+        else:
+            chunk = ctx.actions(traj, b, pair["command"], derived_seed(ctx.config.seed, "action", *draw))
+            band = -1 if chunk is None else int(chunk_band(chunk, xp=np))
+            kept = band == ATOMIC_COMMANDS.index(pair["command"])
+            pose = np.array([*traj.positions[b], traj.yaws[b]])
+            outcome = {"band": ATOMIC_COMMANDS[band] if band >= 0 else "", "status": "kept" if kept else "rejected",
+                       "reason": "" if kept else ("collision" if chunk is None else "outside_band"),
+                       "poses": chunk_to_poses(chunk, pose, traj.spacing).tolist() if kept else None}
+        entry = {"key": key, "trajectory": traj.id, "window": row["window"], "frame": b, "index": pair["index"],
+                 "command": pair["command"], "instruction": pair["instruction"], "correct": pair["correct"],
+                 **outcome}
+        drawn.setdefault(draw, entry)
+        log.append([entry])
