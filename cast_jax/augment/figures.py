@@ -24,7 +24,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from PIL import Image
 
-from cast_jax.atomic_commands import ATOMIC_COMMANDS
+from cast_jax.atomic_commands import ATOMIC_COMMANDS, AtomicCommand
 from cast_jax.augment.decompose import Segment
 from cast_jax.augment.ingest import Trajectory
 from cast_jax.sim.report import draw_world
@@ -72,7 +72,7 @@ def _view(ax: Any, paths: Sequence[np.ndarray]) -> None:
 
 
 def draw(traj: Trajectory, segment: Segment, window: tuple[int, int], branches: Sequence[dict[str, Any]]) -> bytes:
-    """The PNG of one decision point: `segment` is the executed one starting there, `window` the frames
+    """The PNG of one decision point: `segment` is the executed motion starting there, `window` the frames
     (start, end), inclusive, drawn in bold; `branches` are kept action rows ("poses" [H+1, 3] world
     (x, y, yaw), "command", "instruction") branching from it."""
     b = segment.start
@@ -117,14 +117,18 @@ def draw(traj: Trajectory, segment: Segment, window: tuple[int, int], branches: 
 
 
 def write(out: Path, trajectories: dict[str, Trajectory], segments: dict[str, list[Segment]],
-          kept_actions: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Writes the pictures under `out`/figures; returns one entry per picture (file relative to `out`)."""
+          kept_actions: Iterable[dict[str, Any]], executed: dict[tuple[str, int], str]) -> list[dict[str, Any]]:
+    """Writes the pictures under `out`/figures; returns one entry per picture (file relative to `out`).
+
+    `executed`: the command executed from each decision point (trajectory, frame), as the counterfactual stage
+    recorded it (a point inside a segment executes the rest of it)."""
     entries = []
     points = decision_points(r for r in kept_actions if r["trajectory"] in trajectories)
     if points:
         (out / FIGURES_DIR).mkdir(exist_ok=True)
     for i, (traj_id, b, rows) in enumerate(points, 1):
-        segment = next(s for s in segments[traj_id] if s.start == b)
+        containing = next(s for s in segments[traj_id] if s.start <= b < s.end)
+        segment = Segment(b, containing.end, AtomicCommand(executed[traj_id, b]))
         window = min(r["window"][0] for r in rows), max(r["window"][1] for r in rows)  # the windows' union
         name = f"{FIGURES_DIR}/branches_{i}.png"
         tmp = out / f"{name}.tmp"

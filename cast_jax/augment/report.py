@@ -178,8 +178,9 @@ def _information_markdown(information: dict[str, dict[str, Any]]) -> list[str]:
 
 def write(ctx: Context, episodes: dict[str, int]) -> dict[str, Any]:
     report = build(ctx, episodes)
+    executed = {(r["trajectory"], r["frame"]): r["executed"] for r in ctx.logs["counterfactual"].rows()}
     report["figures"] = figures.write(ctx.out, ctx.trajectories, ctx.segments,
-                                      (r for r in ctx.logs["actions"].rows() if r["status"] == "kept"))
+                                      (r for r in ctx.logs["actions"].rows() if r["status"] == "kept"), executed)
     for name, text in (("report.json", json.dumps(report, indent=2) + "\n"), ("report.md", markdown(report))):
         path: Path = ctx.out / name
         tmp = path.with_suffix(".tmp")

@@ -162,3 +162,25 @@ def test_a_negative_stride_is_a_config_error(src: Path, tmp_path: Path) -> None:
                                                ("counterfactual_actions", "planner")])
     with pytest.raises(ConfigError, match="decision_stride"):
         pipeline.check_config(config)
+
+
+def test_the_report_draws_a_decision_point_inside_a_segment(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from cast_jax.augment import figures
+
+    base = _drive_halt_turn()
+    for i in range(len(base)):
+        Image.new("RGB", (16, 16), (40, 90, 160)).save(tmp_path / f"{i}.jpg")
+    traj = Trajectory(base.id, tmp_path, base.dataset, SPACING, base.positions, base.yaws,
+                      tuple(tmp_path / f"{i}.jpg" for i in range(len(base))))
+    ctx = _context(traj, stride=3)
+    inner = next(p for p in stages.decision_points(ctx, traj.id, 0, len(traj) - 1)
+                 if all(s.start != p.frame for s in ctx.segments[traj.id]))
+    pose = [*traj.positions[inner.frame], traj.yaws[inner.frame]]
+    rows = [{"key": f"k{i}", "trajectory": traj.id, "window": [0, 30], "frame": inner.frame, "command": command,
+             "instruction": command, "poses": [pose] * 9} for i, command in enumerate(("turn left", "turn right"))]
+    entries = figures.write(tmp_path, {traj.id: traj}, ctx.segments, rows,
+                            {(traj.id, inner.frame): inner.executed.value})
+    assert [(e["frame"], e["executed"]) for e in entries] == [(inner.frame, inner.executed.value)]
+    assert (tmp_path / entries[0]["file"]).read_bytes().startswith(b"\x89PNG")
