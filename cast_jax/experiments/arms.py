@@ -8,7 +8,7 @@ are, without training.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 from cast_jax.cli import UsageError
 
@@ -42,7 +42,9 @@ class Arm:
     # The augmentation report's information-bound entry that describes this arm's training data, and a note.
     information: str = "after"
     information_note: str = ""
-    baseline: str = ""  # baselines: a cast_jax.sim.policies.BUILTIN_POLICIES name, or "hierarchical"
+    # baselines: a cast_jax.sim.policies.BUILTIN_POLICIES name, or "hierarchical" (the manipulation experiment's:
+    # a cast_jax.tabletop.policies.BUILTIN_POLICIES name)
+    baseline: str = ""
 
     @property
     def trained(self) -> bool:
@@ -66,22 +68,25 @@ DEFAULT = ("standard", "cast", "oracle", "forward", "random", "hierarchical")
 ABLATIONS = ("cast_acc60_70", "cast_no_atomic", "cast_planner_actions")
 
 
-def parse_arms(text: str) -> tuple[str, ...]:
-    """--arms: comma-separated names, "default", or "all" (default + ablations); in ARMS order."""
+def parse_arms(text: str, registry: Mapping[str, Arm] | None = None, default: Sequence[str] = DEFAULT,
+               ablations: Sequence[str] = ABLATIONS) -> tuple[str, ...]:
+    """--arms: comma-separated names, "default", or "all" (default + ablations); in registry order (ARMS and
+    its default and ablations unless another experiment passes its own)."""
+    registry = ARMS if registry is None else registry
     chosen: set[str] = set()
     for name in (n.strip() for n in text.split(",")):
         if name == "all":
-            chosen |= {*DEFAULT, *ABLATIONS}
+            chosen |= {*default, *ablations}
         elif name == "default":
-            chosen |= set(DEFAULT)
-        elif name in ARMS:
+            chosen |= set(default)
+        elif name in registry:
             chosen.add(name)
         else:
             raise UsageError(f"--arms: unknown arm {name!r}; expected comma-separated names of "
-                             f"{', '.join(ARMS)}, or default, or all")
+                             f"{', '.join(registry)}, or default, or all")
     if not chosen:
         raise UsageError("--arms: no arms given")
-    return tuple(a for a in ARMS if a in chosen)
+    return tuple(a for a in registry if a in chosen)
 
 
 def augmentations(arms: Iterable[str]) -> list[Augmentation]:

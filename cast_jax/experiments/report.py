@@ -2,7 +2,9 @@
 
 `summarize` pools each arm's closed-loop evaluations (one cast_jax.sim.run_evaluation result per seed) over
 seeds and trials, per category and overall, with 95% Wilson intervals, and the CAST - Standard difference
-with Newcombe's interval; `markdown` and `plot` render that structure, which is all they read.
+with Newcombe's interval; `markdown` and `plot` render that structure, which is all they read. The groups, the
+title and the closing explanation default to navigation's; the manipulation experiment
+(cast_jax.experiments.manipulation) passes its own.
 """
 
 from __future__ import annotations
@@ -20,6 +22,19 @@ DIFFERENCE = ("cast", "standard")  # the paper's comparison: CounterfactualVLA -
 # The trainer's validation metrics the diagnostics table shows, when an arm's run logged them (cast_jax.tasks.vla).
 DIAGNOSTICS = ("val/loss", "val/decoded_action_l1", "val/steer/all", "val/steer/branch/hindsight",
                "val/steer/branch/counterfactual", "val/steer/branch/atomic")
+
+TITLE = "Steerability experiment: CounterfactualVLA (CAST) vs Standard VLA"
+FORMAT = "cast_jax.experiments.steerability/1"
+MEANING = ("Each trial drives the policy closed loop in a held-out synthetic world (cast_jax.sim) from a seeded "
+           "start, with the task's instruction; success means the task's detector fired (object: ended within "
+           "0.5 m of the named object; referential: reached the named side or object; continuous: stayed within "
+           "1 m of the named structure for 2 m or more) without touching anything else, within the step budget. "
+           "Trained arms share the model, steps, batch and seed and differ only in their training data. The "
+           "baselines bracket the scale: `oracle` is the privileged planner (what the tasks allow), `forward` "
+           "drives straight and `random` draws random arcs (what ignoring the instruction scores), and "
+           "`hierarchical` runs the atomic policy under a privileged command chooser. An interval that spans "
+           "the baselines' rates, or a difference interval that contains 0, means this run cannot tell the "
+           "arms apart; small scales (tiny, demo) check the machinery, not the paper's claim.")
 
 
 def _rate(k: int, n: int) -> dict[str, Any]:
@@ -39,19 +54,21 @@ def summarize(settings: Mapping[str, Any], evaluations: Mapping[str, Mapping[int
               information_source: Mapping[str, str] | None = None,
               diagnostics: Mapping[str, Mapping[int, Mapping[str, float]]] | None = None,
               stages: Mapping[int, Mapping[str, float]] | None = None,
-              wall_seconds: float | None = None) -> dict[str, Any]:
-    """evaluations: arm -> seed -> run_evaluation's results; information: arm -> seed -> the training data's MI
-    bound (bits); diagnostics: arm -> seed -> the trainer's last validation metrics. Returns the results.json
+              wall_seconds: float | None = None, groups: tuple[str, ...] = GROUPS, title: str = TITLE,
+              meaning: str = MEANING, format: str = FORMAT, plot_title: str = "steerability") -> dict[str, Any]:
+    """evaluations: arm -> seed -> run_evaluation's results ({"overall", "categories": {group: tally}, "tasks"});
+    information: arm -> seed -> the training data's MI bound (bits); diagnostics: arm -> seed -> the trainer's last
+    validation metrics; groups: the categories reported, "overall" among them. Returns the results.json
     structure."""
     arms: dict[str, Any] = {}
     for arm, by_seed in evaluations.items():
         pooled: dict[str, Any] = {}
-        for group in GROUPS:
+        for group in groups:
             k = sum(_counts(r, group)[0] for r in by_seed.values())
             n = sum(_counts(r, group)[1] for r in by_seed.values())
             if n:
                 pooled[group] = _rate(k, n)
-        per_seed = {str(seed): {g: _rate(*_counts(r, g)) for g in GROUPS if _counts(r, g)[1]}
+        per_seed = {str(seed): {g: _rate(*_counts(r, g)) for g in groups if _counts(r, g)[1]}
                     for seed, r in sorted(by_seed.items())}
         tasks: dict[str, Any] = {}
         for r in by_seed.values():
@@ -75,13 +92,13 @@ def summarize(settings: Mapping[str, Any], evaluations: Mapping[str, Mapping[int
     a, b = DIFFERENCE
     if a in arms and b in arms:
         difference = {"arms": [a, b]}
-        for group in GROUPS:
+        for group in groups:
             if group in arms[a] and group in arms[b]:
                 x, y = arms[a][group], arms[b][group]
                 d = newcombe(x["successes"], x["trials"], y["successes"], y["trials"])
                 difference[group] = {"difference": round(d.estimate, 4), "ci95": [round(d.low, 4), round(d.high, 4)]}
-    return {"format": "cast_jax.experiments.steerability/1", "settings": dict(settings), "arms": arms,
-            "difference": difference,
+    return {"format": format, "settings": dict(settings), "title": title, "groups": list(groups), "arms": arms,
+            "difference": difference, "meaning": meaning, "plot_title": plot_title,
             "stages": {str(s): dict(v) for s, v in sorted((stages or {}).items())}, "wall_seconds": wall_seconds}
 
 
@@ -94,24 +111,25 @@ def _cell(r: Mapping[str, Any] | None) -> str:
 
 def markdown(results: Mapping[str, Any]) -> str:
     s, arms = results["settings"], results["arms"]
-    lines = ["# Steerability experiment: CounterfactualVLA (CAST) vs Standard VLA", "",
+    groups = tuple(results.get("groups", GROUPS))  # the reported groups (navigation's by default)
+    lines = [f"# {results.get('title', TITLE)}", "",
              f"Scale `{s.get('scale')}`, seeds {s.get('seeds')}, {s.get('trials')} trial(s) per task and seed; "
              "success k/n pooled over seeds and trials, rate, 95% Wilson interval in %.", "",
-             "| arm | " + " | ".join(GROUPS) + " |", "|---|" + "---|" * len(GROUPS)]
+             "| arm | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
     for arm, r in arms.items():
-        lines.append(f"| {arm} | " + " | ".join(_cell(r.get(g)) for g in GROUPS) + " |")
+        lines.append(f"| {arm} | " + " | ".join(_cell(r.get(g)) for g in groups) + " |")
     d = results.get("difference")
     if d:
         cells = [("-" if g not in d else f"{100 * d[g]['difference']:+.0f} pts [{100 * d[g]['ci95'][0]:+.0f}, "
-                  f"{100 * d[g]['ci95'][1]:+.0f}]") for g in GROUPS]
+                  f"{100 * d[g]['ci95'][1]:+.0f}]") for g in groups]
         lines.append(f"| **{d['arms'][0]} - {d['arms'][1]}** | " + " | ".join(cells) + " |")
     lines += ["", "The difference row is CAST's success rate minus the Standard VLA's, in percentage points, with "
               "Newcombe's hybrid score interval (95%) from the two pooled Wilson intervals."]
 
-    lines += ["", "## Per seed", "", "| arm | seed | " + " | ".join(GROUPS) + " |", "|---|---|" + "---|" * len(GROUPS)]
+    lines += ["", "## Per seed", "", "| arm | seed | " + " | ".join(groups) + " |", "|---|---|" + "---|" * len(groups)]
     for arm, r in arms.items():
-        for seed, groups in r["per_seed"].items():
-            lines.append(f"| {arm} | {seed} | " + " | ".join(_cell(groups.get(g)) for g in GROUPS) + " |")
+        for seed, by_group in r["per_seed"].items():
+            lines.append(f"| {arm} | {seed} | " + " | ".join(_cell(by_group.get(g)) for g in groups) + " |")
 
     names = list(dict.fromkeys(t for r in arms.values() for t in r["tasks"]))
     lines += ["", "## Per task", "", "| task | category | instruction | " + " | ".join(arms) + " |",
@@ -158,18 +176,9 @@ def markdown(results: Mapping[str, Any]) -> str:
     if results.get("wall_seconds") is not None:
         lines.append(f"- this invocation: {results['wall_seconds']:.0f} s")
 
-    lines += ["", "## What the numbers mean", "",
-              "Each trial drives the policy closed loop in a held-out synthetic world (cast_jax.sim) from a seeded "
-              "start, with the task's instruction; success means the task's detector fired (object: ended within "
-              "0.5 m of the named object; referential: reached the named side or object; continuous: stayed within "
-              "1 m of the named structure for 2 m or more) without touching anything else, within the step budget. "
-              "Trained arms share the model, steps, batch and seed and differ only in their training data. The "
-              "baselines bracket the scale: `oracle` is the privileged planner (what the tasks allow), `forward` "
-              "drives straight and `random` draws random arcs (what ignoring the instruction scores), and "
-              "`hierarchical` runs the atomic policy under a privileged command chooser. An interval that spans "
-              "the baselines' rates, or a difference interval that contains 0, means this run cannot tell the "
-              "arms apart; small scales (tiny, demo) check the machinery, not the paper's claim."]
+    lines += ["", "## What the numbers mean", "", results.get("meaning", MEANING)]
     return "\n".join(lines) + "\n"
+
 
 
 def plot(results: Mapping[str, Any], path: Path) -> None:
@@ -181,19 +190,21 @@ def plot(results: Mapping[str, Any], path: Path) -> None:
     from matplotlib import pyplot as plt
 
     arms = results["arms"]
-    fig, ax = plt.subplots(figsize=(7.0, 3.2))
+    groups = tuple(results.get("groups", GROUPS))
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.1 * len(groups)), 3.2))
     width = 0.8 / max(len(arms), 1)
-    x = np.arange(len(GROUPS))
+    x = np.arange(len(groups))
     for i, (arm, r) in enumerate(arms.items()):
-        rates = np.array([r[g]["rate"] if g in r else np.nan for g in GROUPS])
-        lows = np.array([r[g]["ci95"][0] if g in r else np.nan for g in GROUPS])
-        highs = np.array([r[g]["ci95"][1] if g in r else np.nan for g in GROUPS])
+        rates = np.array([r[g]["rate"] if g in r else np.nan for g in groups])
+        lows = np.array([r[g]["ci95"][0] if g in r else np.nan for g in groups])
+        highs = np.array([r[g]["ci95"][1] if g in r else np.nan for g in groups])
         ax.bar(x - 0.4 + (i + 0.5) * width, 100 * rates, width, label=arm,
                yerr=100 * np.stack([rates - lows, highs - rates]), capsize=2, error_kw={"lw": 0.8})
-    ax.set_xticks(x, GROUPS)
+    ax.set_xticks(x, groups)
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
-    ax.set_title(f"steerability, scale {results['settings'].get('scale')} (95% Wilson intervals)", fontsize=9)
+    ax.set_title(f"{results.get('plot_title', 'steerability')}, scale {results['settings'].get('scale')} "
+                 "(95% Wilson intervals)", fontsize=9)
     ax.legend(fontsize=7, ncol=min(len(arms), 5), loc="upper center", bbox_to_anchor=(0.5, -0.12), frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -68,12 +68,18 @@ def nav_config(scale: Scale) -> ml_collections.ConfigDict:
     except ConfigError as e:
         raise ConfigError(f"--scale={scale.name} trains nav:{scale.nav_variant}, which configs/nav.py cannot "
                           f"give: {e}") from e
-    for dotted, value in scale.nav_overrides:
+    return apply_overrides(c, scale.nav_overrides, f"scale {scale.name}: nav:{scale.nav_variant}")
+
+
+def apply_overrides(c: ml_collections.ConfigDict, overrides: tuple[tuple[str, Any], ...],
+                    where: str) -> ml_collections.ConfigDict:
+    """Sets each (dotted field, value) of `overrides` in `c`; a field `c` lacks is a ConfigError naming `where`."""
+    for dotted, value in overrides:
         *parents, leaf = dotted.split(".")
         node = c
         for key in parents:
             node = node[key]
         if leaf not in node:
-            raise ConfigError(f"scale {scale.name}: nav:{scale.nav_variant} has no field {dotted!r}")
+            raise ConfigError(f"{where} has no field {dotted!r}")
         node[leaf] = value
     return c

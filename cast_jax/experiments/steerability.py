@@ -109,8 +109,9 @@ def check_folder(out: Path, settings: dict[str, Any]) -> bool:
 class Stages:
     """DIR/seed{s}/stages/<name>.json: written when a stage finishes (with its wall time and what it reports)."""
 
-    def __init__(self, root: Path, seed: int, started: float) -> None:
+    def __init__(self, root: Path, seed: int, started: float, log: Callable[[float, str], None] | None = None) -> None:
         self.dir, self.seed, self.started = root / STAGES, seed, started
+        self.log = log or _log
 
     def record(self, name: str) -> dict[str, Any] | None:
         path = self.dir / f"{name}.json"
@@ -121,9 +122,9 @@ class Stages:
         stopped early (a preempted trainer): nothing is recorded and the caller stops."""
         done = self.record(name)
         if done is not None:
-            _log(self.started, f"seed {self.seed}: {what}: done before ({done['seconds']:.0f} s), skipped")
+            self.log(self.started, f"seed {self.seed}: {what}: done before ({done['seconds']:.0f} s), skipped")
             return done
-        _log(self.started, f"seed {self.seed}: {what} ...")
+        self.log(self.started, f"seed {self.seed}: {what} ...")
         start = time.perf_counter()
         result = work()
         if result is None:
@@ -133,7 +134,7 @@ class Stages:
         tmp = self.dir / f"{name}.json.tmp"
         tmp.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
         tmp.replace(self.dir / f"{name}.json")
-        _log(self.started, f"seed {self.seed}: {what}: done in {record['seconds']:.0f} s")
+        self.log(self.started, f"seed {self.seed}: {what}: done in {record['seconds']:.0f} s")
         return record
 
     def seconds(self) -> dict[str, float]:

@@ -5,6 +5,10 @@ it succeeds when the goal holds in its last state (a pick: still holding the lif
 object resting in or on the vessel).
 
     python -m cast_jax.tabletop.evaluation --policy=oracle --trials=10 [--tasks=distractors,...] [--out=DIR]
+    python -m cast_jax.tabletop.evaluation --policy=WORKDIR ...   # a trained VLA run (--config=manip:tabletop)
+
+--policy is a built-in policy's name (oracle, guess, mean, random) or the workdir of a trained manipulation
+VLA run, evaluated through `policies.VLAActFn` at its latest checkpoint.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from cast_jax.errors import InputError
 from cast_jax.sim.files import prepare_output_dir
 from cast_jax.tabletop import gripper
 from cast_jax.tabletop.constants import ACTION_DIM, IMAGE_SIZE
-from cast_jax.tabletop.policies import BUILTIN_POLICIES, ActFn
+from cast_jax.tabletop.policies import BUILTIN_POLICIES, ActFn, make_policy
 from cast_jax.tabletop.render import Renderer
 from cast_jax.tabletop.tasks import CATEGORIES, TASKS, VARIANTS, TaskTrial, build_trial, select_tasks
 
@@ -128,7 +132,8 @@ def markdown_table(results: dict) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--policy", choices=sorted(BUILTIN_POLICIES), default="oracle")
+    parser.add_argument("--policy", default="oracle",
+                        help=f"{'|'.join(sorted(BUILTIN_POLICIES))}, or a trained VLA run's workdir")
     parser.add_argument("--tasks", default="", help="comma-separated selectors (default: all 12 tasks)")
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
@@ -139,7 +144,14 @@ def main(argv: list[str] | None = None) -> dict:
         selected = select_tasks(args.tasks.split(",")) if args.tasks else None
     except ValueError as err:
         raise InputError(str(err)) from err
-    results = run_evaluation(BUILTIN_POLICIES[args.policy](), selected, args.trials, args.seed, args.image_size,
+    if args.policy not in BUILTIN_POLICIES and "://" not in args.policy and not Path(args.policy).is_dir():
+        raise InputError(f"--policy={args.policy}: neither a built-in policy ({', '.join(sorted(BUILTIN_POLICIES))}) "
+                         "nor a folder (a trained VLA run's workdir)")
+    try:
+        policy = make_policy(args.policy)
+    except ValueError as err:
+        raise InputError(f"--policy={args.policy}: {err}") from err
+    results = run_evaluation(policy, selected, args.trials, args.seed, args.image_size,
                              args.policy, args.out)
     print(markdown_table(results), end="")
     return results
