@@ -1,7 +1,7 @@
 """Closed-loop steerability benchmark in the synthetic worlds.
 
     python -m cast_jax.evaluate --policy=NAME_OR_CHECKPOINT --out=DIR [--tasks=...] [--trials=K]
-        [--seed=S] [--decoding=argmax|median]
+        [--seed=S] [--decoding=argmax|median] [--step=N]
 
 NAME is a built-in policy (oracle, forward, random); a directory is a trained checkpoint, loaded
 with `cast_jax.policies.load`; ws://HOST:PORT is a policy served by `python -m cast_jax.serve` (the same
@@ -40,9 +40,12 @@ SERVED = ("ws://", "wss://")  # --policy=ws://HOST:PORT, a running python -m cas
 TOKEN_ENV = "CAST_JAX_SERVE_TOKEN"
 
 
-def resolve_policy(name_or_path: str, decoding: str | None = None) -> ActFn:
+def resolve_policy(name_or_path: str, decoding: str | None = None, step: int | None = None) -> ActFn:
     """A built-in policy by name, `hierarchical:ATOMIC_WORKDIR`, or a checkpoint directory's policy as a callable;
-    `decoding` overrides a VLA checkpoint's decoding rule (cast_jax.models.decode.RULES)."""
+    `decoding` overrides a VLA checkpoint's decoding rule (cast_jax.models.decode.RULES); `step` picks a checkpoint
+    directory's checkpoint (default: the latest)."""
+    if step is not None and (name_or_path in BUILTIN_POLICIES or name_or_path.startswith((HIERARCHICAL, *SERVED))):
+        raise cli.UsageError("--step applies to a checkpoint folder")
     if name_or_path in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[name_or_path]()
     if name_or_path.startswith(HIERARCHICAL):
@@ -64,7 +67,7 @@ def resolve_policy(name_or_path: str, decoding: str | None = None) -> ActFn:
 
     if decoding is not None and decoding not in RULES:
         raise cli.UsageError(f"--decoding={decoding}: unknown rule; expected one of {', '.join(RULES)}")
-    loaded = policies.load(path, **({"decoding": decoding} if decoding else {}))
+    loaded = policies.load(path, step, **({"decoding": decoding} if decoding else {}))
 
     def act(image: np.ndarray, instruction: str) -> np.ndarray:
         return loaded.act(image, instruction)
@@ -124,13 +127,16 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--max_turn_rate", type=float, default=ControllerConfig.max_turn_rate)
     parser.add_argument("--decoding", default=None,
                         help="a VLA checkpoint's bin decoding rule (argmax | median), instead of its training one")
+    parser.add_argument("--step", type=int, default=None,
+                        help="a checkpoint folder's checkpoint to evaluate (default: the latest)")
     args = parser.parse_args(argv)
-    policy = resolve_policy(args.policy, args.decoding)
+    policy = resolve_policy(args.policy, args.decoding, args.step)
     results = run_evaluation(
         policy, args.out, tasks=args.tasks.split(",") if args.tasks else None,
         trials=args.trials, seed=args.seed, image_size=args.image_size,
         controller=ControllerConfig(max_speed=args.max_speed, max_turn_rate=args.max_turn_rate),
-        policy_name=args.policy + (f" (decoding {args.decoding})" if args.decoding else ""),
+        policy_name=args.policy + (f" (step {args.step})" if args.step is not None else "")
+        + (f" (decoding {args.decoding})" if args.decoding else ""),
     )
     print(report.text_table(results))
     print(f"results written to {args.out}")

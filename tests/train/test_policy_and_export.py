@@ -83,6 +83,20 @@ def test_the_evaluator_can_override_the_decoding_rule(reference_run):
         policies.load(str(reference_run), decoding="mean")
 
 
+def test_the_evaluator_can_pick_a_checkpoint_step(reference_run):
+    from cast_jax import cli, policies
+    from cast_jax.evaluate import resolve_policy
+
+    image = _images()[0]
+    earlier = policies.load(str(reference_run), step=20)
+    np.testing.assert_array_equal(resolve_policy(str(reference_run), step=20)(image, "go forward"),
+                                  earlier.act(image, "go forward"))
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint for step 7; available: \[10, 20, 25, 30\]"):
+        resolve_policy(str(reference_run), step=7)
+    with pytest.raises(cli.UsageError, match="--step applies to a checkpoint folder"):
+        resolve_policy("forward", step=20)
+
+
 @pytest.mark.parametrize("instruction", INSTRUCTIONS)
 def test_prompts_use_the_training_layout(policy, instruction):
     assert instruction in synthetic.INSTRUCTIONS
