@@ -191,7 +191,7 @@ def plot(results: Mapping[str, Any], path: Path) -> None:
 
     arms = results["arms"]
     groups = tuple(results.get("groups", GROUPS))
-    fig, ax = plt.subplots(figsize=(max(7.0, 1.1 * len(groups)), 3.2))
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.5 * len(groups)), 3.2))
     width = 0.8 / max(len(arms), 1)
     x = np.arange(len(groups))
     for i, (arm, r) in enumerate(arms.items()):
@@ -200,7 +200,7 @@ def plot(results: Mapping[str, Any], path: Path) -> None:
         highs = np.array([r[g]["ci95"][1] if g in r else np.nan for g in groups])
         ax.bar(x - 0.4 + (i + 0.5) * width, 100 * rates, width, label=arm,
                yerr=100 * np.stack([rates - lows, highs - rates]), capsize=2, error_kw={"lw": 0.8})
-    ax.set_xticks(x, groups)
+    ax.set_xticks(x, groups, fontsize=8 if len(groups) > 4 else None)
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
     ax.set_title(f"{results.get('plot_title', 'steerability')}, scale {results['settings'].get('scale')} "
