@@ -39,6 +39,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
 
     # Decision points (where counterfactual branches start): every atomic segment's start (0, the paper's), or also
     # every k-th frame inside a segment (k > 0; the executed command there is the rest of the segment's motion).
+    # On nav:sim's v7 data, k = 3 gave 2.5x the counterfactual episodes but no better closed loop at 4000 steps
+    # (4/81 vs 11/81 on benchmark seed 1), so the variants keep 0.
     c.decision_stride = 0
     c.counterfactual_prefix = -1  # observed frames before the branch; -1 = from the window start
     # Source poses kept (unobserved, no image) after each hindsight window and atomic segment, so the chunks of

@@ -102,7 +102,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.actions.decoding = "median"
         # A counterfactual trains on its branch frame and the frame before it (whose chunk is the branch's motion
         # from its second step on), not on the prefix: on v7 data this raised the validation steerability probe
-        # from 0.21 to 0.32 (counterfactual branch 0.14 -> 0.35) at 4000 steps (closed loop unchanged: 0-2/27).
+        # from 0.21 to 0.32 (counterfactual branch 0.14 -> 0.35) at 4000 steps; closed loop the same within noise
+        # (11/81 vs 10/81 on benchmark seed 1, 3 starts per task).
         c.data.counterfactual_label_frames = 1
         c.num_steps = 4000
         c.eval_interval = 1000
