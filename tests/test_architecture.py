@@ -34,8 +34,10 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("train", ["cast_jax.train"]),
     # The CAST pipeline: atomic-policy sampling, oracle/VLM labels from sim, configs loaded like the trainer's.
     ("augmentation", ["cast_jax.augment"]),
+    # The benchmark CLIs load trained runs (cast_jax.evaluate for navigation, cast_jax.tabletop.evaluation for the
+    # tabletop, whose trial runner nothing lower imports).
     ("entry points", ["cast_jax.demo", "cast_jax.evaluate", "cast_jax.export_hf", "cast_jax.convert",
-                      "cast_jax.export_dataset"]),
+                      "cast_jax.export_dataset", "cast_jax.tabletop.evaluation"]),
     ("experiments", ["cast_jax.experiments"]),  # whole runs of the system (explore -> ... -> evaluate) and their report
 ]
 

@@ -281,7 +281,8 @@ def evaluate(policy: Any, out: Path, scale: Scale, trials: int, seed: int, name:
 
 
 def make_policy(arm: Arm, workdir: Path) -> Any:
-    from cast_jax.tabletop.policies import BUILTIN_POLICIES, VLAActFn
+    from cast_jax.policies.tabletop import VLAActFn
+    from cast_jax.tabletop.policies import BUILTIN_POLICIES
 
     return VLAActFn.load(str(workdir)) if arm.trained else BUILTIN_POLICIES[arm.baseline]()
 

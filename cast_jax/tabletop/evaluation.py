@@ -8,7 +8,7 @@ object resting in or on the vessel).
     python -m cast_jax.tabletop.evaluation --policy=WORKDIR ...   # a trained VLA run (--config=manip:tabletop)
 
 --policy is a built-in policy's name (oracle, guess, mean, random) or the workdir of a trained manipulation
-VLA run, evaluated through `policies.VLAActFn` at its latest checkpoint.
+VLA run, evaluated through `cast_jax.policies.tabletop.VLAActFn` at its latest checkpoint.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from cast_jax.errors import InputError
 from cast_jax.sim.files import prepare_output_dir
 from cast_jax.tabletop import gripper
 from cast_jax.tabletop.constants import ACTION_DIM, IMAGE_SIZE
-from cast_jax.tabletop.policies import BUILTIN_POLICIES, ActFn, make_policy
+from cast_jax.tabletop.policies import BUILTIN_POLICIES, ActFn
 from cast_jax.tabletop.render import Renderer
 from cast_jax.tabletop.tasks import CATEGORIES, TASKS, VARIANTS, TaskTrial, build_trial, select_tasks
 
@@ -130,6 +130,15 @@ def markdown_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def resolve_policy(spec: str) -> ActFn:
+    """A BUILTIN_POLICIES name, or the workdir of a trained manipulation VLA run (its latest checkpoint)."""
+    if spec in BUILTIN_POLICIES:
+        return BUILTIN_POLICIES[spec]()
+    from cast_jax.policies.tabletop import VLAActFn  # deferred: loading a run imports the model stack
+
+    return VLAActFn.load(spec)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy", default="oracle",
@@ -148,7 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise InputError(f"--policy={args.policy}: neither a built-in policy ({', '.join(sorted(BUILTIN_POLICIES))}) "
                          "nor a folder (a trained VLA run's workdir)")
     try:
-        policy = make_policy(args.policy)
+        policy = resolve_policy(args.policy)
     except ValueError as err:
         raise InputError(f"--policy={args.policy}: {err}") from err
     results = run_evaluation(policy, selected, args.trials, args.seed, args.image_size,

@@ -3,8 +3,7 @@
 A policy is any callable (image uint8 (S, S, 3), instruction) -> action (7,) in the Bridge layout
 (`constants`), called at CONTROL_RATE. Two optional hooks: `reset(trial)` before each trial, and, for
 privileged policies only, `observe(scene, state)` before each call. Learned policies use neither; the
-oracle uses both. `VLAActFn` adapts a trained manipulation VLA run (one 7-D action per step) to this
-interface; `make_policy` turns a name or a run's workdir into a policy.
+oracle uses both. A trained manipulation VLA run becomes one through `cast_jax.policies.tabletop.VLAActFn`.
 """
 
 from __future__ import annotations
@@ -15,9 +14,6 @@ import numpy as np
 
 from cast_jax.tabletop import goals, gripper, planner
 from cast_jax.tabletop.constants import (
-    ACTION_DIM,
-    GRIPPER_CLOSED,
-    GRIPPER_OPEN,
     GRIPPER_THRESHOLD,
     MAX_ROTATION,
     MAX_TRANSLATION,
@@ -133,44 +129,6 @@ def mean_demo_action(count: int) -> np.ndarray:
     mean = np.mean(actions, axis=0)
     mean[6] = 1.0 if mean[6] >= GRIPPER_THRESHOLD else 0.0
     return mean
-
-
-class VLAActFn:
-    """A trained VLA (`cast_jax.policies.VLAPolicy`, horizon 1, 7-D Bridge actions) as a tabletop policy.
-
-    Each call renders nothing itself: it hands the frame and the instruction to the VLA (which resizes the
-    frame to its own resolution, as training did) and returns the chunk's one action, un-normalized by the
-    run's action statistics; the gripper command is snapped to open (1) or closed (0) at GRIPPER_THRESHOLD.
-    """
-
-    def __init__(self, vla) -> None:
-        tokenizer = vla.action_tokenizer
-        if (tokenizer.horizon, tokenizer.action_dim) != (1, ACTION_DIM):
-            raise ValueError(f"a tabletop policy gives one {ACTION_DIM}-D action per step; this VLA gives chunks of "
-                             f"{tokenizer.horizon} x {tokenizer.action_dim} (train one with --config=manip:tabletop)")
-        self.vla = vla
-
-    @classmethod
-    def load(cls, workdir: str, **kwargs) -> VLAActFn:
-        """The latest checkpoint of the VLA run in `workdir`; kwargs go to VLAPolicy (dataset=, decoding=)."""
-        from cast_jax import policies
-
-        vla = policies.load(workdir, **kwargs)
-        if not isinstance(vla, policies.VLAPolicy):
-            raise ValueError(f"{workdir}: not a VLA run (its checkpoint holds a {type(vla).__name__})")
-        return cls(vla)
-
-    def __call__(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        action = np.asarray(self.vla.act(image, instruction), np.float64).reshape(ACTION_DIM)
-        action[6] = GRIPPER_OPEN if action[6] >= GRIPPER_THRESHOLD else GRIPPER_CLOSED
-        return action
-
-
-def make_policy(spec: str) -> ActFn:
-    """A BUILTIN_POLICIES name, or the workdir of a trained manipulation VLA run (`VLAActFn`)."""
-    if spec in BUILTIN_POLICIES:
-        return BUILTIN_POLICIES[spec]()
-    return VLAActFn.load(spec)
 
 
 BUILTIN_POLICIES: dict[str, Callable[[], ActFn]] = {

@@ -1,4 +1,5 @@
-"""A trained VLA as a tabletop policy (`policies.VLAActFn`) and `--policy=WORKDIR` of the evaluation CLI."""
+"""A trained VLA as a tabletop policy (`cast_jax.policies.tabletop.VLAActFn`) and `--policy=WORKDIR` of the
+evaluation CLI."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ import numpy as np
 import pytest
 
 from cast_jax.errors import InputError
-from cast_jax.tabletop.evaluation import check_action, main, run_trial
-from cast_jax.tabletop.policies import BUILTIN_POLICIES, OraclePolicy, VLAActFn, make_policy
+from cast_jax.policies.tabletop import VLAActFn
+from cast_jax.tabletop.evaluation import check_action, main, resolve_policy, run_trial
+from cast_jax.tabletop.policies import BUILTIN_POLICIES, OraclePolicy
 from cast_jax.tabletop.tasks import build_trial
 
 
@@ -49,8 +51,8 @@ def test_the_adapter_drives_a_closed_loop_trial():
     assert {shape for shape, _ in vla.calls} == {(16, 16, 3)}
 
 
-def test_make_policy_and_the_command_line_policy_argument(tmp_path):
-    assert isinstance(make_policy("oracle"), OraclePolicy)
+def test_resolve_policy_and_the_command_line_policy_argument(tmp_path):
+    assert isinstance(resolve_policy("oracle"), OraclePolicy)
     assert set(BUILTIN_POLICIES) == {"oracle", "guess", "mean", "random"}
     with pytest.raises(InputError, match=r"--policy=nowhere: neither a built-in policy .* nor a folder"):
         main(["--policy=nowhere", "--tasks=pick/block/clean", "--trials=1"])
