@@ -51,6 +51,15 @@ class Counterfactual:
     instruction: str
 
 
+def command_toward(bearing: float) -> AtomicCommand:
+    """The atomic command that heads for something at `bearing` (radians, left positive): a turn beyond TURN_BEARING,
+    a veer beyond VEER_BEARING, else going forward (the thresholds of the counterfactual instructions)."""
+    side = "LEFT" if bearing > 0 else "RIGHT"
+    if abs(bearing) > TURN_BEARING:
+        return AtomicCommand[f"TURN_{side}"]
+    return AtomicCommand[f"ADJUST_{side}"] if abs(bearing) > VEER_BEARING else AtomicCommand.GO_FORWARD
+
+
 def primitive_chunk(command: AtomicCommand, horizon: int = ACTION_HORIZON) -> np.ndarray:
     """[horizon, 2] the canonical motion for `command` as a chunk: robot-frame per-step deltas in waypoint-spacing
     units (an arc of constant curvature and speed)."""

@@ -1,0 +1,128 @@
+"""A dense grounding dataset: can a model learn to tell two objects apart by colour at all?
+
+    python -m cast_jax.sim.grounding_data --out=DIR [--worlds=2400] [--seed=0] [--image_size=64]
+
+writes the RLDS dataset ``DIR/tfds/sim_grounding/1.0.0`` (CAST schema, hindsight branch): single-frame episodes
+from poses facing a coloured pair of same-kind objects ("the red couch" and "the green couch") with both in view,
+each frame twice, once per name, labelled with the canonical chunk of the atomic command that heads for the named
+object (`labeler.command_toward`). Every image thus carries both answers and only the colour word picks one: the
+easiest possible data for colour grounding, far denser than any trajectory's. A model trained on it alone
+(`python -m cast_jax.train --config=nav:sim --config.data.data_dir=DIR/tfds --config.data.datasets=sim_grounding
+...`) and probed with `python -m cast_jax.evaluate --grounding` separates "the navigation data does not teach
+grounding" from "the model does not learn it from any data". The worlds are seeded apart from the benchmark's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from cast_jax import cli
+from cast_jax.data import schema
+from cast_jax.errors import InputError
+from cast_jax.outputs import check_fresh, staged
+from cast_jax.sim.constants import CAMERA_FOV, WAYPOINT_SPACING, WORLD_KINDS
+from cast_jax.sim.grounding import MARGIN, MIN_SEPARATION, bearing
+from cast_jax.sim.labeler import command_toward, primitive_path
+from cast_jax.sim.layouts import generate_world
+from cast_jax.sim.render import Renderer
+from cast_jax.sim.world import SceneObject, World
+
+DATASET = "sim_grounding"
+VAL_EVERY = 10  # every 10th world is a validation world
+MAX_DISTANCE = 8.0  # metres from the robot to either object of the pair
+POSE_TRIES = 8  # random poses tried per pair and world
+STREAM = 11  # the seed stream of these worlds, apart from the benchmark's and the generated data's
+
+
+class GroundingDataError(InputError, ValueError):
+    """An argument that cannot make the dataset."""
+
+
+def coloured_pairs(world: World) -> list[tuple[SceneObject, SceneObject]]:
+    """The kinds of which the world holds exactly two objects, of different colours (tables excepted: the kitchen's
+    are named by place, "the table next to the pillar")."""
+    by_kind: dict[str, list[SceneObject]] = {}
+    for obj in world.objects:
+        by_kind.setdefault(obj.kind, []).append(obj)
+    return [(objs[0], objs[1]) for kind, objs in by_kind.items()
+            if kind != "table" and len(objs) == 2 and objs[0].colour != objs[1].colour]
+
+
+def pair_poses(world: World, a: SceneObject, b: SceneObject, rng: np.random.Generator,
+               tries: int = POSE_TRIES) -> Iterator[tuple[np.ndarray, tuple[float, float]]]:
+    """Collision-free poses (x, y, yaw) near the pair, facing its midpoint give or take 0.3 rad, with both objects in
+    view (MARGIN inside the field of view's edges, MIN_SEPARATION apart) and within MAX_DISTANCE; with the two
+    objects' bearings (radians, left positive)."""
+    midpoint = (a.position + b.position) / 2
+    for _ in range(tries):
+        xy = midpoint + rng.uniform(-MAX_DISTANCE + 1, MAX_DISTANCE - 1, 2)
+        d = midpoint - xy
+        pose = np.array([*xy, np.arctan2(d[1], d[0]) + rng.uniform(-0.3, 0.3)])
+        if world.clearance(pose[None, :2])[0] < 0.4:
+            continue
+        angles = (bearing(pose, a.position), bearing(pose, b.position))
+        far = max(np.linalg.norm(o.position - xy) for o in (a, b))
+        if max(map(abs, angles)) > CAMERA_FOV / 2 - MARGIN or abs(angles[0] - angles[1]) < MIN_SEPARATION \
+                or far > MAX_DISTANCE:
+            continue
+        yield pose, angles
+
+
+def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episode]:
+    """The episodes of world `index` (kinds in turn): two per pose, one per name of its pair."""
+    kind = WORLD_KINDS[index % len(WORLD_KINDS)]
+    world_seed = int(np.random.SeedSequence([seed, index, STREAM]).generate_state(1)[0])
+    world = generate_world(kind, world_seed)
+    rng = np.random.default_rng(world_seed)
+    renderer, out = Renderer(world, image_size), []
+    for a, b in coloured_pairs(world):
+        for pose, angles in pair_poses(world, a, b, rng):
+            image = schema.encode_image(renderer.render(pose))
+            for obj, angle in zip((a, b), angles, strict=True):
+                path = primitive_path(pose, command_toward(angle), WAYPOINT_SPACING)
+                steps = np.diff(np.vstack([pose[:2], path]), axis=0)
+                out.append(schema.hindsight_episode(
+                    f"{kind}/{index}/{len(out)}", DATASET, [image], pose[None, :2], pose[None, 2],
+                    [f"move to the {obj.colour} {obj.kind}"], WAYPOINT_SPACING,
+                    future_positions=path, future_yaws=np.arctan2(steps[:, 1], steps[:, 0])))
+    return out
+
+
+def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64) -> dict[str, int]:
+    """Writes `out/tfds/sim_grounding/1.0.0` from `worlds` seeded worlds; returns the episode count per split."""
+    problems = [f"{name} must be >= {low}, got {value}" for name, value, low in
+                (("worlds", worlds, VAL_EVERY + 1), ("seed", seed, 0), ("image_size", image_size, 8)) if value < low]
+    if problems:
+        raise GroundingDataError("; ".join(problems))
+    label = f"--out={out}"
+    check_fresh(out, label)  # before the minutes of rendering
+    splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
+    for index in tqdm(range(worlds), desc="grounding worlds", unit="world"):
+        splits["val" if index % VAL_EVERY == 0 else "train"] += world_episodes(index, seed, image_size)
+    with staged(out, label) as scratch:
+        schema.write_episodes(scratch / "tfds", DATASET, splits,
+                              description="Single frames facing coloured pairs, each labelled once per name.")
+    return {split: len(eps) for split, eps in splits.items()}
+
+
+def main(argv: list[str] | None = None) -> dict[str, int]:
+    parser = argparse.ArgumentParser(prog="python -m cast_jax.sim.grounding_data", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, help="a new (or empty) folder")
+    parser.add_argument("--worlds", type=int, default=2400)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--image_size", type=int, default=64)
+    args = parser.parse_args(argv)
+    counts = write(args.out, args.worlds, args.seed, args.image_size)
+    print(f"{DATASET}: {counts['train']} train and {counts['val']} val episodes in {Path(args.out) / 'tfds'}")
+    return counts
+
+
+if __name__ == "__main__":
+    sys.exit(cli.run(main))
