@@ -102,7 +102,10 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         # src: a tabletop dataset folder (python -m cast_jax.tabletop.dataset): tfds/<source_name>/1.0.0,
         # embodied_features.json (per-step subtask labels), scenes.json (the tabletop oracle's truth).
         c.source_name = "tabletop"
-        c.source_splits = "train,val"  # read in this order; the output's split is again by episode (val_fraction)
+        c.source_splits = "train,val"  # read in this order
+        # Each episode stays in the split it was read from ("train" -> train, any other -> val; val_fraction unused),
+        # so the Standard arm, trained on the source's splits, holds out the same originals as the CAST arm.
+        c.keep_source_split = True
         c.labels = ""  # "" = <src>/embodied_features.json
         c.vlm.backend = "tabletop_oracle"
         c.counterfactual_prefix = 8  # observed frames before the branch frame kept in a counterfactual episode

@@ -17,7 +17,8 @@ pipeline's (the output-folder manifest and resumption, the row logs, the VLM lay
                   decision point, from the frames seen up to it (seeded per row);
   write           per episode: the original episode with its task, a `schema.manipulation_counterfactual`
                   per kept action (the `counterfactual_prefix` frames before the branch, then the branch
-                  frame with the atomic policy's action), and the atomic episodes of its subtask segments.
+                  frame with the atomic policy's action), and the atomic episodes of its subtask segments; all
+                  in the original's source split with `keep_source_split` (configs/augment.py manip).
 
 The dataset reads with ``config.data.standardize=cast_manip`` (configs/manip.py).
 """
@@ -82,21 +83,29 @@ def labels_path(config: ml_collections.ConfigDict) -> str:
     return config.labels or str(Path(config.src) / LABELS_FILE)
 
 
-def read_episodes(config: ml_collections.ConfigDict, src: Path) -> dict[str, LabeledEpisode]:
-    """{file path: labeled episode} of every source split, in record order."""
+def read_episodes(config: ml_collections.ConfigDict, src: Path) -> tuple[dict[str, LabeledEpisode], dict[str, str]]:
+    """{file path: labeled episode} of every source split, in record order, and {file path: its split}."""
     data_dir = src / TFDS_DIR
     if not (data_dir / config.source_name).is_dir() or not Path(labels_path(config)).is_file():
         raise NoEpisodesError(f"--config.src={src}: expected {TFDS_DIR}/{config.source_name}/ (a Bridge-layout "
                               f"dataset) and {labels_path(config)} (its subtask labels), as python -m "
                               "cast_jax.tabletop.dataset writes them")
     out: dict[str, LabeledEpisode] = {}
+    split_of: dict[str, str] = {}
     for split in splits(config):
         source = DataSource(name=config.source_name, data_dir=str(data_dir), split=split, standardize="bridge")
         for episode in labeled_episodes(source, labels_path(config)):
             if episode.file_path in out:
                 raise SubtaskLabelError(f"episode {episode.file_path!r} appears twice in {config.source_name}")
             out[episode.file_path] = episode
-    return out
+            split_of[episode.file_path] = split
+    return out, split_of
+
+
+def val_episodes(config: ml_collections.ConfigDict, split_of: dict[str, str]) -> set[str] | None:
+    """With `keep_source_split`, the episodes read from any split but "train" (each keeps its split, so an arm
+    trained on the originals alone holds out the same ones); else None (the `val_fraction` re-split)."""
+    return {k for k, split in split_of.items() if split != "train"} if config.keep_source_split else None
 
 
 class _Offers:
@@ -210,9 +219,10 @@ def episodes(ctx: Context) -> dict[str, list[schema.Episode]]:
     return out
 
 
-def write(ctx: Context) -> dict[str, int]:
-    """The dataset ``<out>/tfds/<name>/1.0.0`` unless it is already there; its episode counts."""
-    return write_dataset(ctx, lambda: episodes(ctx), action_dim=ACTION_DIM,
+def write(ctx: Context, val: set[str] | None = None) -> dict[str, int]:
+    """The dataset ``<out>/tfds/<name>/1.0.0`` unless it is already there (val: `val_episodes`); its episode
+    counts."""
+    return write_dataset(ctx, lambda: episodes(ctx), val=val, action_dim=ACTION_DIM,
                          description="CAST manipulation augmentation (cast_jax.augment): original, counterfactual "
                                      "and atomic episodes with per-step actions.")
 
@@ -265,7 +275,7 @@ def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None)
     pipeline.check_config(config)
     check(config)
     src, out = Path(config.src).resolve(), Path(config.out).resolve()
-    found = read_episodes(config, src)
+    found, split_of = read_episodes(config, src)
     expected = pipeline.manifest(config, src, [(k, src) for k in found], origin)
     pipeline.check_output(out, expected)
     policy = AtomicPolicy.load(config.atomic_policy)  # RunNotFoundError: a missing or non-atomic run
@@ -294,7 +304,7 @@ def run(config: ml_collections.ConfigDict, origin: dict[str, str] | None = None)
             if vlm.failed > failed:
                 raise pipeline.unanswered(store, name, vlm.failed - failed)
         start = time.perf_counter()
-        counts = write(ctx)
+        counts = write(ctx, val_episodes(config, split_of))
         seconds["write"], start = time.perf_counter() - start, time.perf_counter()
         summary = report(ctx, counts)
         seconds["report"] = time.perf_counter() - start

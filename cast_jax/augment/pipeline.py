@@ -42,7 +42,7 @@ RESUMABLE_FIELDS: tuple[str, ...] = (
     "vlm.price_input_per_mtok", "vlm.price_output_per_mtok")
 # Fields added after folders were made without them: the manifest records one only where it differs from this
 # value, which is what the older folders ran with, so they still resume.
-LATER_FIELDS: dict[str, Any] = {"decision_stride": 0, "mirror_episodes": False}
+LATER_FIELDS: dict[str, Any] = {"decision_stride": 0, "mirror_episodes": False, "keep_source_split": False}
 
 
 class OutputFolderError(InputError, FileExistsError):

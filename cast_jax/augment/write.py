@@ -84,17 +84,18 @@ def write(ctx: Context) -> dict[str, int]:
 
 
 def write_dataset(ctx: Context, make_episodes: Callable[[], dict[str, list[schema.Episode]]], *, description: str,
-                  **schema_kwargs) -> dict[str, int]:
+                  val: set[str] | None = None, **schema_kwargs) -> dict[str, int]:
     """``<out>/tfds/<name>/1.0.0`` from `make_episodes()` ({trajectory: episodes}, called only when the dataset is
-    not there yet), split by trajectory; its episode counts per split and branch. `schema_kwargs` go to
-    `schema.write_episodes` (e.g. `action_dim`)."""
+    not there yet), split by trajectory: the trajectories in `val`, else `val_trajectories`' share; its episode
+    counts per split and branch. `schema_kwargs` go to `schema.write_episodes` (e.g. `action_dim`)."""
     final, scratch = ctx.out / TFDS_DIR, ctx.out / SCRATCH_DIR
     if final.exists():
         return json.loads((final / COUNTS_FILE).read_text())
     if scratch.exists():  # left by an interrupted write of this run
         shutil.rmtree(scratch)
     by_trajectory = make_episodes()
-    val = val_trajectories(sorted(by_trajectory), ctx.config.seed, ctx.config.val_fraction)
+    if val is None:
+        val = val_trajectories(sorted(by_trajectory), ctx.config.seed, ctx.config.val_fraction)
     splits = {"train": [e for t, eps in by_trajectory.items() if t not in val for e in eps],
               "val": [e for t, eps in by_trajectory.items() if t in val for e in eps]}
     schema.write_episodes(scratch, ctx.config.name, {k: v for k, v in splits.items() if v},

@@ -120,7 +120,7 @@ SCALES: dict[str, Scale] = {
                        ("model.vision.mlp_dim", 64), ("model.vision.num_heads", 2), ("model.text.width", 32),
                        ("model.text.depth", 1), ("model.text.mlp_dim", 64), ("model.text.num_heads", 2),
                        ("model.text.head_dim", 16)),
-        augment_overrides=(("val_fraction", 0.25), ("counterfactual_prefix", 4)),
+        augment_overrides=(("counterfactual_prefix", 4),),
         trials=1, tasks=("pick/block/clean", "pick/block/distractors", "put/block_in_bowl/clean",
                          "put/block_in_bowl/distractors")),
     # The CPU recipe (about 30 minutes on two busy cores): 60 + 6 demonstrations at 64 px, a 200-step atomic

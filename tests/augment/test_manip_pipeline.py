@@ -49,7 +49,7 @@ def manip_run(tmp_path_factory) -> dict[str, Path]:
 
 def _args(run: dict[str, Path]) -> list[str]:
     return ["--config=augment:manip", f"--config.src={run['src']}", f"--config.out={run['out']}",
-            f"--config.atomic_policy={run['atomic']}", "--config.progress=false", "--config.val_fraction=0.25",
+            f"--config.atomic_policy={run['atomic']}", "--config.progress=false",
             "--config.counterfactual_prefix=4"]
 
 
@@ -72,9 +72,20 @@ def test_tabletop_demos_become_a_cast_dataset_the_trainer_reads(manip_run, capsy
     assert episodes["atomic"] == stages["decompose"]["segments"] and episodes["val"] > 0
     assert "counterfactual: decision_points" in printed
 
+    # Each original keeps its source split (keep_source_split), so a Standard arm holds out the same ones.
+    import tensorflow_datasets as tfds
+
+    builder = tfds.builder_from_directory(str(out / "tfds" / "cast_augmented" / "1.0.0"))
+    originals = {split: sorted(m["file_path"].decode() for m in tfds.as_numpy(
+        builder.as_dataset(split=split).map(lambda e: e["episode_metadata"])) if m["branch"] == b"hindsight")
+        for split in ("train", "val")}
+    source_builder = tfds.builder_from_directory(str(manip_run["src"] / "tfds" / "tabletop" / "1.0.0"))
+    assert originals == {split: sorted(m["file_path"].decode() for m in tfds.as_numpy(
+        source_builder.as_dataset(split=split).map(lambda e: e["episode_metadata"]))) for split in ("train", "val")}
+
     # Every counterfactual row: another task the scene affords, its action the atomic policy's, reproducibly.
     scenes = json.loads((manip_run["src"] / "scenes.json").read_text())
-    source = read_episodes(config_from_args("augment:manip", [("src", str(manip_run["src"]))]), manip_run["src"])
+    source, _ = read_episodes(config_from_args("augment:manip", [("src", str(manip_run["src"]))]), manip_run["src"])
     policy = AtomicPolicy.load(str(manip_run["atomic"]))
     rows = [json.loads(line) for line in (out / "rows" / "actions.jsonl").read_text().splitlines()]
     for row in rows:
