@@ -306,7 +306,7 @@ def hindsight_episode(
     )
 
 
-def _headings(positions: np.ndarray, start_yaw: float, min_step: float) -> np.ndarray:
+def headings(positions: np.ndarray, start_yaw: float, min_step: float) -> np.ndarray:
     """[M, 2] -> [M] direction of travel into each point; kept from the previous point when not moving."""
     out = np.empty(len(positions))
     out[0] = start_yaw
@@ -357,7 +357,7 @@ def counterfactual_episode(
             f"(off by {gap:.3g} m)"
         )
     if counterfactual_yaws is None:
-        cf_yaws = _headings(cf, source.yaws[branch_frame], 1e-3 * source.waypoint_spacing)
+        cf_yaws = headings(cf, source.yaws[branch_frame], 1e-3 * source.waypoint_spacing)
     else:
         cf_yaws = np.asarray(counterfactual_yaws, np.float64).reshape(-1)
     b = branch_frame - start

@@ -46,6 +46,12 @@ def bearing(pose: np.ndarray, point: np.ndarray) -> float:
     return float(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - pose[2]))))
 
 
+def pair_in_view(bearings: tuple[float, float]) -> bool:
+    """Whether both objects of a pair, at these bearings (radians), are MARGIN inside the field of view and
+    MIN_SEPARATION apart."""
+    return max(map(abs, bearings)) <= CAMERA_FOV / 2 - MARGIN and abs(bearings[0] - bearings[1]) >= MIN_SEPARATION
+
+
 def chunk_bearing(chunk: np.ndarray) -> float:
     """The direction of a chunk's end point (the sum of its per-step deltas), robot frame."""
     end = np.asarray(chunk, float).reshape(-1, 2).sum(0)
@@ -73,7 +79,7 @@ def probes(seed: int = 0, fractions: Sequence[float] = FRACTIONS, offsets: Seque
             if world.collisions(pose[None, :2])[0] is not None:
                 continue
             angles = (bearing(pose, (a.x, a.y)), bearing(pose, (b.x, b.y)))
-            if max(abs(x) for x in angles) > CAMERA_FOV / 2 - MARGIN or abs(angles[0] - angles[1]) < MIN_SEPARATION:
+            if not pair_in_view(angles):
                 continue
             kind = target.kind.replace("_", " ")
             found.append(Probe(name, world, pose,

@@ -26,8 +26,8 @@ from cast_jax import cli
 from cast_jax.data import schema
 from cast_jax.errors import InputError
 from cast_jax.outputs import check_fresh, staged
-from cast_jax.sim.constants import CAMERA_FOV, WAYPOINT_SPACING, WORLD_KINDS
-from cast_jax.sim.grounding import MARGIN, MIN_SEPARATION, bearing
+from cast_jax.sim.constants import WAYPOINT_SPACING, WORLD_KINDS
+from cast_jax.sim.grounding import bearing, pair_in_view
 from cast_jax.sim.labeler import command_toward, primitive_path
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.render import Renderer
@@ -57,7 +57,7 @@ def coloured_pairs(world: World) -> list[tuple[SceneObject, SceneObject]]:
 def pair_poses(world: World, a: SceneObject, b: SceneObject, rng: np.random.Generator,
                tries: int = POSE_TRIES) -> Iterator[tuple[np.ndarray, tuple[float, float]]]:
     """Collision-free poses (x, y, yaw) near the pair, facing its midpoint give or take 0.3 rad, with both objects in
-    view (MARGIN inside the field of view's edges, MIN_SEPARATION apart) and within MAX_DISTANCE; with the two
+    view (`grounding.pair_in_view`) and within MAX_DISTANCE; with the two
     objects' bearings (radians, left positive)."""
     midpoint = (a.position + b.position) / 2
     for _ in range(tries):
@@ -67,11 +67,8 @@ def pair_poses(world: World, a: SceneObject, b: SceneObject, rng: np.random.Gene
         if world.clearance(pose[None, :2])[0] < 0.4:
             continue
         angles = (bearing(pose, a.position), bearing(pose, b.position))
-        far = max(np.linalg.norm(o.position - xy) for o in (a, b))
-        if max(map(abs, angles)) > CAMERA_FOV / 2 - MARGIN or abs(angles[0] - angles[1]) < MIN_SEPARATION \
-                or far > MAX_DISTANCE:
-            continue
-        yield pose, angles
+        if pair_in_view(angles) and max(np.linalg.norm(o.position - xy) for o in (a, b)) <= MAX_DISTANCE:
+            yield pose, angles
 
 
 def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episode]:
@@ -86,11 +83,11 @@ def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episod
             image = schema.encode_image(renderer.render(pose))
             for obj, angle in zip((a, b), angles, strict=True):
                 path = primitive_path(pose, command_toward(angle), WAYPOINT_SPACING)
-                steps = np.diff(np.vstack([pose[:2], path]), axis=0)
+                yaws = schema.headings(np.vstack([pose[:2], path]), pose[2], 1e-3 * WAYPOINT_SPACING)[1:]
                 out.append(schema.hindsight_episode(
                     f"{kind}/{index}/{len(out)}", DATASET, [image], pose[None, :2], pose[None, 2],
                     [f"move to the {obj.colour} {obj.kind}"], WAYPOINT_SPACING,
-                    future_positions=path, future_yaws=np.arctan2(steps[:, 1], steps[:, 0])))
+                    future_positions=path, future_yaws=yaws))
     return out
 
 

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from cast_jax.atomic_commands import AtomicCommand
 from cast_jax.data import schema
-from cast_jax.sim import grounding, grounding_data
+from cast_jax.sim import geometry, grounding, grounding_data
 from cast_jax.sim.constants import CAMERA_FOV, WAYPOINT_SPACING
 from cast_jax.sim.labeler import TURN_BEARING, VEER_BEARING, command_toward, primitive_chunk
 from cast_jax.sim.layouts import generate_world
@@ -38,9 +38,8 @@ def test_coloured_pairs_are_two_same_kind_objects_of_two_colours():
 
 def _decode(episode: schema.Episode) -> np.ndarray:
     """[8, 2] the episode's chunk in the robot frame, per-step deltas in waypoint-spacing units."""
-    yaw = episode.yaws[0]
-    rot = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
-    return np.diff(episode.positions, axis=0) @ rot.T / WAYPOINT_SPACING
+    pose = np.array([*episode.positions[0], episode.yaws[0]])
+    return np.diff(geometry.to_robot_frame(episode.positions, pose), axis=0) / WAYPOINT_SPACING
 
 
 def test_each_frame_is_labelled_once_per_name_and_heads_for_the_named_object():
