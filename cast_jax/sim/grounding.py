@@ -7,7 +7,8 @@ each of the two and scores a chunk as correct when it heads nearer the named obj
 Chance is 50%. `same_side` is the share of poses where both names head to the same side: the colour word made
 no difference there (1 for a policy that ignores the instruction). A policy that takes a fixed direction from
 each name, whatever the image ("the red couch: turn right"), is right where the layout happens to agree, about
-half the time over worlds. Occlusion is not checked: another object may hide part of one of the pair.
+half the time over worlds. Both objects must be seen (`scene.sightings`: in range, not behind a wall); another
+object may still hide part of one of the pair.
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ import numpy as np
 from cast_jax.sim.constants import CAMERA_FOV
 from cast_jax.sim.policies import ActFn, policy_context
 from cast_jax.sim.render import Renderer
+from cast_jax.sim.scene import sightings
 from cast_jax.sim.tasks import build_benchmark_task, select_tasks
-from cast_jax.sim.world import World
+from cast_jax.sim.world import SceneObject, World
 
 FRACTIONS = (0.0, 0.3, 0.55)  # of the way from the world's start to the pair's midpoint
 OFFSETS = (-1.0, 0.0, 1.0)  # metres sideways of that line
@@ -52,6 +54,16 @@ def pair_in_view(bearings: tuple[float, float]) -> bool:
     return max(map(abs, bearings)) <= CAMERA_FOV / 2 - MARGIN and abs(bearings[0] - bearings[1]) >= MIN_SEPARATION
 
 
+def pair_visible(world: World, pose: np.ndarray, a: SceneObject, b: SceneObject) -> tuple[float, float] | None:
+    """The bearings (radians) of a and b from pose where both are in view (`pair_in_view`) and seen
+    (`scene.sightings`: within range, not behind a wall); else None."""
+    angles = (bearing(pose, a.position), bearing(pose, b.position))
+    if not pair_in_view(angles):
+        return None
+    seen = {s.id for s in sightings(world, pose)}
+    return angles if a.id in seen and b.id in seen else None
+
+
 def chunk_bearing(chunk: np.ndarray) -> float:
     """The direction of a chunk's end point (the sum of its per-step deltas), robot frame."""
     end = np.asarray(chunk, float).reshape(-1, 2).sum(0)
@@ -78,8 +90,8 @@ def probes(seed: int = 0, fractions: Sequence[float] = FRACTIONS, offsets: Seque
             pose = np.array([*xy, np.arctan2(d[1], d[0])])
             if world.collisions(pose[None, :2])[0] is not None:
                 continue
-            angles = (bearing(pose, (a.x, a.y)), bearing(pose, (b.x, b.y)))
-            if not pair_in_view(angles):
+            angles = pair_visible(world, pose, a, b)
+            if angles is None:
                 continue
             kind = target.kind.replace("_", " ")
             found.append(Probe(name, world, pose,

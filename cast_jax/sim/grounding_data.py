@@ -27,7 +27,7 @@ from cast_jax.data import schema
 from cast_jax.errors import InputError
 from cast_jax.outputs import check_fresh, staged
 from cast_jax.sim.constants import WAYPOINT_SPACING, WORLD_KINDS
-from cast_jax.sim.grounding import bearing, pair_in_view
+from cast_jax.sim.grounding import pair_visible
 from cast_jax.sim.labeler import command_toward, primitive_path
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.render import Renderer
@@ -57,8 +57,8 @@ def coloured_pairs(world: World) -> list[tuple[SceneObject, SceneObject]]:
 def pair_poses(world: World, a: SceneObject, b: SceneObject, rng: np.random.Generator,
                tries: int = POSE_TRIES) -> Iterator[tuple[np.ndarray, tuple[float, float]]]:
     """Collision-free poses (x, y, yaw) near the pair, facing its midpoint give or take 0.3 rad, with both objects in
-    view (`grounding.pair_in_view`) and within MAX_DISTANCE; with the two
-    objects' bearings (radians, left positive)."""
+    view and seen (`grounding.pair_visible`: not behind a wall) and within MAX_DISTANCE; with the two objects'
+    bearings (radians, left positive)."""
     midpoint = (a.position + b.position) / 2
     for _ in range(tries):
         xy = midpoint + rng.uniform(-MAX_DISTANCE + 1, MAX_DISTANCE - 1, 2)
@@ -66,8 +66,8 @@ def pair_poses(world: World, a: SceneObject, b: SceneObject, rng: np.random.Gene
         pose = np.array([*xy, np.arctan2(d[1], d[0]) + rng.uniform(-0.3, 0.3)])
         if world.clearance(pose[None, :2])[0] < 0.4:
             continue
-        angles = (bearing(pose, a.position), bearing(pose, b.position))
-        if pair_in_view(angles) and max(np.linalg.norm(o.position - xy) for o in (a, b)) <= MAX_DISTANCE:
+        angles = pair_visible(world, pose, a, b)
+        if angles is not None and max(np.linalg.norm(o.position - xy) for o in (a, b)) <= MAX_DISTANCE:
             yield pose, angles
 
 

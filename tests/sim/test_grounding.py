@@ -12,6 +12,7 @@ from cast_jax import evaluate
 from cast_jax.sim import grounding
 from cast_jax.sim.constants import CAMERA_FOV
 from cast_jax.sim.policies import ForwardPolicy
+from cast_jax.sim.scene import sightings
 from cast_jax.sim.tasks import build_benchmark_task
 
 
@@ -26,6 +27,7 @@ def test_every_probe_sees_a_coloured_pair_and_names_each(seed: int):
             (obj,) = [o for o in world.objects if name == f"move to the {o.colour} {o.kind.replace('_', ' ')}"]
             assert angle == pytest.approx(grounding.bearing(probe.pose, (obj.x, obj.y)))
             assert abs(angle) < CAMERA_FOV / 2
+            assert obj.id in {s.id for s in sightings(world, probe.pose)}
         assert probe.names[0] != probe.names[1] and abs(probe.bearings[0] - probe.bearings[1]) > np.radians(10)
 
 

@@ -1,4 +1,5 @@
-"""cast_jax.sim.grounding_data: every frame faces a coloured pair with both in view and is labelled once per name,
+"""cast_jax.sim.grounding_data: every frame faces a coloured pair with both in view and seen (not behind a wall) and
+is labelled once per name,
 each label heading for the object it names; the command line writes a dataset the input pipeline reads."""
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from cast_jax.sim import geometry, grounding, grounding_data
 from cast_jax.sim.constants import CAMERA_FOV, WAYPOINT_SPACING
 from cast_jax.sim.labeler import TURN_BEARING, VEER_BEARING, command_toward, primitive_chunk
 from cast_jax.sim.layouts import generate_world
+from cast_jax.sim.scene import sightings
 
 
 @given(st.floats(-np.pi, np.pi))
@@ -60,6 +62,7 @@ def test_each_frame_is_labelled_once_per_name_and_heads_for_the_named_object():
             pose = np.array([*episode.positions[0], episode.yaws[0]])
             mine, theirs = grounding.bearing(pose, named.position), grounding.bearing(pose, other.position)
             assert max(abs(mine), abs(theirs)) < CAMERA_FOV / 2 and abs(mine - theirs) >= grounding.MIN_SEPARATION
+            assert {named.id, other.id} <= {s.id for s in sightings(worlds[index], pose)}
             np.testing.assert_allclose(_decode(episode), primitive_chunk(command_toward(mine)), atol=1e-9)
             heading = grounding.chunk_bearing(_decode(episode))
             assert abs(heading - mine) < abs(heading - theirs) or command_toward(mine) == command_toward(theirs)
