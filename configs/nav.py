@@ -108,8 +108,9 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         # More steps do not help: on a 6000-step schedule 10/81 at 4000, 7/81 at 5000, 6/81 at 6000 (validation loss
         # flat at 1.90 from 5000).
         # The model itself does not bind a colour word to the image: trained on cast_jax.sim.grounding_data alone (each
-        # frame labelled once per name of the coloured pair in view) it heads for one of the pair, not the named one:
-        # grounding probe 50% after 1500 steps, 40-60% after 1000-3000 steps at lr 3e-3 (README, steerability).
+        # frame labelled once per name of the coloured pair in view) it heads for one of the pair, not the named one
+        # (grounding probe 40-64% over 500-2000 steps, two learning rates), and it fails the same way on two coloured
+        # squares on grey (--scene=squares: 50%): README, steerability.
         c.num_steps = 4000
         c.eval_interval = 1000
         c.save_interval = 1000

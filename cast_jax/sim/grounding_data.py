@@ -1,6 +1,7 @@
 """A dense grounding dataset: can a model learn to tell two objects apart by colour at all?
 
     python -m cast_jax.sim.grounding_data --out=DIR [--worlds=2400] [--seed=0] [--image_size=64]
+        [--scene=worlds|squares]
 
 writes the RLDS dataset ``DIR/tfds/sim_grounding/1.0.0`` (CAST schema, hindsight branch): single-frame episodes
 from poses facing a coloured pair of same-kind objects ("the red couch" and "the green couch") with both in view,
@@ -10,6 +11,10 @@ easiest possible data for colour grounding, far denser than any trajectory's. A 
 (`python -m cast_jax.train --config=nav:sim --config.data.data_dir=DIR/tfds --config.data.datasets=sim_grounding
 ...`) and probed with `python -m cast_jax.evaluate --grounding` separates "the navigation data does not teach
 grounding" from "the model does not learn it from any data". The worlds are seeded apart from the benchmark's.
+
+`--scene=squares` takes the world away: two coloured squares on a grey background, one image per "world", named
+"the <colour> couch" so the benchmark's vocabulary covers them, with the command toward the named square as seen
+through the benchmark's camera (90 degree field of view). A model that fails even there fails at binding itself.
 """
 
 from __future__ import annotations
@@ -26,18 +31,21 @@ from cast_jax import cli
 from cast_jax.data import schema
 from cast_jax.errors import InputError
 from cast_jax.outputs import check_fresh, staged
-from cast_jax.sim.constants import WAYPOINT_SPACING, WORLD_KINDS
+from cast_jax.sim.constants import CAMERA_FOV, WAYPOINT_SPACING, WORLD_KINDS
 from cast_jax.sim.grounding import pair_visible
 from cast_jax.sim.labeler import command_toward, primitive_path
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.render import Renderer
-from cast_jax.sim.world import SceneObject, World
+from cast_jax.sim.world import COLOURS, SceneObject, World
 
 DATASET = "sim_grounding"
 VAL_EVERY = 10  # every 10th world is a validation world
 MAX_DISTANCE = 8.0  # metres from the robot to either object of the pair
 POSE_TRIES = 8  # random poses tried per pair and world
 STREAM = 11  # the seed stream of these worlds, apart from the benchmark's and the generated data's
+SCENES = ("worlds", "squares")
+SQUARE_COLOURS = ("red", "green", "blue", "yellow", "purple", "orange", "black", "white")
+SQUARE_GAP = 3 / 16  # of the image width: the least horizontal distance between the two squares' left edges
 
 
 class GroundingDataError(InputError, ValueError):
@@ -91,20 +99,52 @@ def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episod
     return out
 
 
-def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64) -> dict[str, int]:
-    """Writes `out/tfds/sim_grounding/1.0.0` from `worlds` seeded worlds; returns the episode count per split."""
+def squares_episodes(index: int, seed: int, image_size: int) -> list[schema.Episode]:
+    """The two episodes of squares image `index`: two squares (1/8 of the image wide) of two of SQUARE_COLOURS at
+    one height, left edges at least SQUARE_GAP apart, each named once; the robot at the origin facing +x."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, index, STREAM, 1]))
+    n, side = image_size, max(1, image_size // 8)
+    image = np.full((n, n, 3), 128, np.uint8)
+    colours = [SQUARE_COLOURS[i] for i in rng.choice(len(SQUARE_COLOURS), 2, replace=False)]
+    while True:
+        lefts = rng.integers(0, n - side + 1, 2)
+        if abs(int(lefts[0]) - int(lefts[1])) >= SQUARE_GAP * n:
+            break
+    top = int(rng.integers(n // 4, 3 * n // 4 - side + 1))
+    pose, out = np.zeros(3), []
+    for colour, left in zip(colours, lefts, strict=True):
+        image[top:top + side, left:left + side] = COLOURS[colour]
+    encoded = schema.encode_image(image)
+    focal = (n / 2) / np.tan(CAMERA_FOV / 2)
+    for colour, left in zip(colours, lefts, strict=True):
+        angle = float(np.arctan((n / 2 - (left + side / 2)) / focal))  # left of the image centre is positive
+        path = primitive_path(pose, command_toward(angle), WAYPOINT_SPACING)
+        yaws = schema.headings(np.vstack([pose[:2], path]), pose[2], 1e-3 * WAYPOINT_SPACING)[1:]
+        out.append(schema.hindsight_episode(
+            f"squares/{index}/{len(out)}", DATASET, [encoded], pose[None, :2], pose[None, 2],
+            [f"move to the {colour} couch"], WAYPOINT_SPACING, future_positions=path, future_yaws=yaws))
+    return out
+
+
+def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, scene: str = "worlds") -> dict[str, int]:
+    """Writes `out/tfds/sim_grounding/1.0.0` from `worlds` seeded worlds (or squares images); returns the episode
+    count per split."""
     problems = [f"{name} must be >= {low}, got {value}" for name, value, low in
                 (("worlds", worlds, VAL_EVERY + 1), ("seed", seed, 0), ("image_size", image_size, 8)) if value < low]
+    if scene not in SCENES:
+        problems.append(f"scene must be one of {', '.join(SCENES)}, got {scene!r}")
     if problems:
         raise GroundingDataError("; ".join(problems))
     label = f"--out={out}"
     check_fresh(out, label)  # before the minutes of rendering
     splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
-    for index in tqdm(range(worlds), desc="grounding worlds", unit="world"):
-        splits["val" if index % VAL_EVERY == 0 else "train"] += world_episodes(index, seed, image_size)
+    episodes = squares_episodes if scene == "squares" else world_episodes
+    for index in tqdm(range(worlds), desc=f"grounding {scene}", unit="image" if scene == "squares" else "world"):
+        splits["val" if index % VAL_EVERY == 0 else "train"] += episodes(index, seed, image_size)
     with staged(out, label) as scratch:
         schema.write_episodes(scratch / "tfds", DATASET, splits,
-                              description="Single frames facing coloured pairs, each labelled once per name.")
+                              description="Single frames facing coloured pairs, each labelled once per name"
+                                          + (" (coloured squares on grey)." if scene == "squares" else "."))
     return {split: len(eps) for split, eps in splits.items()}
 
 
@@ -112,11 +152,13 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     parser = argparse.ArgumentParser(prog="python -m cast_jax.sim.grounding_data", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="a new (or empty) folder")
-    parser.add_argument("--worlds", type=int, default=2400)
+    parser.add_argument("--worlds", type=int, default=2400, help="worlds (with --scene=squares: images)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--image_size", type=int, default=64)
+    parser.add_argument("--scene", default="worlds", choices=SCENES,
+                        help="worlds: poses facing coloured pairs; squares: two coloured squares on grey")
     args = parser.parse_args(argv)
-    counts = write(args.out, args.worlds, args.seed, args.image_size)
+    counts = write(args.out, args.worlds, args.seed, args.image_size, args.scene)
     print(f"{DATASET}: {counts['train']} train and {counts['val']} val episodes in {Path(args.out) / 'tfds'}")
     return counts
 

@@ -4,10 +4,13 @@ each label heading for the object it names; the command line writes a dataset th
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from PIL import Image
 
 from cast_jax.atomic_commands import AtomicCommand
 from cast_jax.data import schema
@@ -87,3 +90,36 @@ def test_bad_arguments_and_a_used_folder_are_refused_before_writing(tmp_path):
     with pytest.raises(FileExistsError, match="--out="):
         grounding_data.write(tmp_path / "b", worlds=11, image_size=16)
     assert (tmp_path / "b" / "keep.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("image_size", [64, 128])  # squares of 8 px or more: JPEG keeps their colour
+def test_each_square_is_named_once_and_its_label_heads_for_it(image_size: int):
+    from cast_jax.sim.world import COLOURS
+
+    for index in range(20):
+        first, second = grounding_data.squares_episodes(index, seed=0, image_size=image_size)
+        assert first.images[0] == second.images[0] and first.instructions != second.instructions
+        image = np.asarray(Image.open(io.BytesIO(first.images[0])).convert("RGB"))
+        centres = {}
+        for episode in (first, second):
+            colour = episode.instructions[0].split()[3]
+            near = np.abs(image.astype(int) - COLOURS[colour]).sum(-1) < 60  # the frames are JPEG
+            columns = np.nonzero(near.sum(axis=0) >= image_size // 16)[0]
+            assert abs(len(columns) - image_size // 8) <= 2  # one square of that colour (its JPEG edges blur)
+            centres[colour] = columns.mean() + 0.5
+        for episode in (first, second):
+            colour = episode.instructions[0].split()[3]
+            (other,) = set(centres) - {colour}
+            heading = grounding.chunk_bearing(_decode(episode))
+            # left of the image centre is a left turn; the chunk heads nearer its square's side than the other's
+            mine, theirs = (np.arctan((image_size / 2 - centres[c]) / (image_size / 2)) for c in (colour, other))
+            np.testing.assert_allclose(_decode(episode), primitive_chunk(command_toward(mine)), atol=1e-9)
+            assert abs(heading - mine) < abs(heading - theirs) or command_toward(mine) == command_toward(theirs)
+
+
+def test_the_squares_scene_from_the_command_line_and_an_unknown_scene_refused(tmp_path):
+    counts = grounding_data.main([f"--out={tmp_path / 'sq'}", "--worlds=11", "--image_size=16", "--scene=squares"])
+    assert counts == {"train": 18, "val": 4}  # images 0 and 10 are validation images, two names each
+    with pytest.raises(grounding_data.GroundingDataError, match="scene must be one of worlds, squares, got 'dots'"):
+        grounding_data.write(tmp_path / "x", worlds=11, scene="dots")
+    assert not (tmp_path / "x").exists()
