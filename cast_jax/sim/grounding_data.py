@@ -74,9 +74,20 @@ def pair_poses(world: World, a: SceneObject, b: SceneObject, rng: np.random.Gene
         pose = np.array([*xy, np.arctan2(d[1], d[0]) + rng.uniform(-0.3, 0.3)])
         if world.clearance(pose[None, :2])[0] < 0.4:
             continue
-        angles = pair_visible(world, pose, a, b)
-        if angles is not None and max(np.linalg.norm(o.position - xy) for o in (a, b)) <= MAX_DISTANCE:
+        if max(np.linalg.norm(o.position - xy) for o in (a, b)) > MAX_DISTANCE:
+            continue
+        angles = pair_visible(world, pose, a, b)  # after the cheap checks: it casts rays at every object
+        if angles is not None:
             yield pose, angles
+
+
+def labelled_frame(episode_id: str, image: bytes, pose: np.ndarray, instruction: str, angle: float) -> schema.Episode:
+    """One encoded frame at pose (x, y, yaw) with `instruction` and, as its future, the canonical path of the atomic
+    command toward `angle` (radians, left positive)."""
+    path = primitive_path(pose, command_toward(angle), WAYPOINT_SPACING)
+    yaws = schema.headings(np.vstack([pose[:2], path]), pose[2], 1e-3 * WAYPOINT_SPACING)[1:]
+    return schema.hindsight_episode(episode_id, DATASET, [image], pose[None, :2], pose[None, 2], [instruction],
+                                    WAYPOINT_SPACING, future_positions=path, future_yaws=yaws)
 
 
 def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episode]:
@@ -90,12 +101,8 @@ def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episod
         for pose, angles in pair_poses(world, a, b, rng):
             image = schema.encode_image(renderer.render(pose))
             for obj, angle in zip((a, b), angles, strict=True):
-                path = primitive_path(pose, command_toward(angle), WAYPOINT_SPACING)
-                yaws = schema.headings(np.vstack([pose[:2], path]), pose[2], 1e-3 * WAYPOINT_SPACING)[1:]
-                out.append(schema.hindsight_episode(
-                    f"{kind}/{index}/{len(out)}", DATASET, [image], pose[None, :2], pose[None, 2],
-                    [f"move to the {obj.colour} {obj.kind}"], WAYPOINT_SPACING,
-                    future_positions=path, future_yaws=yaws))
+                out.append(labelled_frame(f"{kind}/{index}/{len(out)}", image, pose,
+                                          f"move to the {obj.colour} {obj.kind}", angle))
     return out
 
 
@@ -118,11 +125,7 @@ def squares_episodes(index: int, seed: int, image_size: int) -> list[schema.Epis
     focal = (n / 2) / np.tan(CAMERA_FOV / 2)
     for colour, left in zip(colours, lefts, strict=True):
         angle = float(np.arctan((n / 2 - (left + side / 2)) / focal))  # left of the image centre is positive
-        path = primitive_path(pose, command_toward(angle), WAYPOINT_SPACING)
-        yaws = schema.headings(np.vstack([pose[:2], path]), pose[2], 1e-3 * WAYPOINT_SPACING)[1:]
-        out.append(schema.hindsight_episode(
-            f"squares/{index}/{len(out)}", DATASET, [encoded], pose[None, :2], pose[None, 2],
-            [f"move to the {colour} couch"], WAYPOINT_SPACING, future_positions=path, future_yaws=yaws))
+        out.append(labelled_frame(f"squares/{index}/{len(out)}", encoded, pose, f"move to the {colour} couch", angle))
     return out
 
 
