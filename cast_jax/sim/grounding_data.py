@@ -1,7 +1,7 @@
 """A dense grounding dataset: can a model learn to tell two objects apart by colour at all?
 
     python -m cast_jax.sim.grounding_data --out=DIR [--worlds=2400] [--seed=0] [--image_size=64]
-        [--scene=worlds|squares]
+        [--scene=worlds|squares] [--colours=red,blue,...]
 
 writes the RLDS dataset ``DIR/tfds/sim_grounding/1.0.0`` (CAST schema, hindsight branch): single-frame episodes
 from poses facing a coloured pair of same-kind objects ("the red couch" and "the green couch") with both in view,
@@ -15,6 +15,8 @@ grounding" from "the model does not learn it from any data". The worlds are seed
 `--scene=squares` takes the world away: two coloured squares on a grey background, one image per "world", named
 "the <colour> couch" so the benchmark's vocabulary covers them, with the command toward the named square as seen
 through the benchmark's camera (90 degree field of view). A model that fails even there fails at binding itself.
+`--colours` draws the squares from a subset of the palette: a binding curriculum's first stage (two colours are
+learned long before eight, and a model that binds two learns the rest far faster than from scratch).
 """
 
 from __future__ import annotations
@@ -106,13 +108,14 @@ def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episod
     return out
 
 
-def squares_episodes(index: int, seed: int, image_size: int) -> list[schema.Episode]:
-    """The two episodes of squares image `index`: two squares (1/8 of the image wide) of two of SQUARE_COLOURS at
-    one height, left edges at least SQUARE_GAP apart, each named once; the robot at the origin facing +x."""
+def squares_episodes(index: int, seed: int, image_size: int,
+                     palette: tuple[str, ...] = SQUARE_COLOURS) -> list[schema.Episode]:
+    """The two episodes of squares image `index`: two squares (1/8 of the image wide) of two of `palette`'s colours
+    at one height, left edges at least SQUARE_GAP apart, each named once; the robot at the origin facing +x."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index, STREAM, 1]))
     n, side = image_size, max(1, image_size // 8)
     image = np.full((n, n, 3), 128, np.uint8)
-    colours = [SQUARE_COLOURS[i] for i in rng.choice(len(SQUARE_COLOURS), 2, replace=False)]
+    colours = [palette[i] for i in rng.choice(len(palette), 2, replace=False)]
     while True:
         lefts = rng.integers(0, n - side + 1, 2)
         if abs(int(lefts[0]) - int(lefts[1])) >= SQUARE_GAP * n:
@@ -129,21 +132,31 @@ def squares_episodes(index: int, seed: int, image_size: int) -> list[schema.Epis
     return out
 
 
-def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, scene: str = "worlds") -> dict[str, int]:
-    """Writes `out/tfds/sim_grounding/1.0.0` from `worlds` seeded worlds (or squares images); returns the episode
-    count per split."""
+def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, scene: str = "worlds",
+          colours: tuple[str, ...] | None = None) -> dict[str, int]:
+    """Writes `out/tfds/sim_grounding/1.0.0` from `worlds` seeded worlds (or squares images, their colours drawn
+    from `colours`, all of SQUARE_COLOURS by default); returns the episode count per split."""
     problems = [f"{name} must be >= {low}, got {value}" for name, value, low in
                 (("worlds", worlds, VAL_EVERY + 1), ("seed", seed, 0), ("image_size", image_size, 8)) if value < low]
     if scene not in SCENES:
         problems.append(f"scene must be one of {', '.join(SCENES)}, got {scene!r}")
+    if colours is not None:
+        unknown = [c for c in colours if c not in SQUARE_COLOURS]
+        if scene != "squares":
+            problems.append("colours applies to scene 'squares' only (the worlds' objects have their own colours)")
+        elif unknown or len(set(colours)) < 2:
+            problems.append(f"colours must be two or more distinct names from {', '.join(SQUARE_COLOURS)}, "
+                            f"got {', '.join(colours) or 'none'}")
     if problems:
         raise GroundingDataError("; ".join(problems))
     label = f"--out={out}"
     check_fresh(out, label)  # before the minutes of rendering
     splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
-    episodes = squares_episodes if scene == "squares" else world_episodes
+    palette = tuple(dict.fromkeys(colours or SQUARE_COLOURS))
     for index in tqdm(range(worlds), desc=f"grounding {scene}", unit="image" if scene == "squares" else "world"):
-        splits["val" if index % VAL_EVERY == 0 else "train"] += episodes(index, seed, image_size)
+        episodes = (squares_episodes(index, seed, image_size, palette) if scene == "squares"
+                    else world_episodes(index, seed, image_size))
+        splits["val" if index % VAL_EVERY == 0 else "train"] += episodes
     with staged(out, label) as scratch:
         schema.write_episodes(scratch / "tfds", DATASET, splits,
                               description="Single frames facing coloured pairs, each labelled once per name"
@@ -160,8 +173,11 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     parser.add_argument("--image_size", type=int, default=64)
     parser.add_argument("--scene", default="worlds", choices=SCENES,
                         help="worlds: poses facing coloured pairs; squares: two coloured squares on grey")
+    parser.add_argument("--colours", default=None, help="squares only: the colours to draw from, comma-separated "
+                                                         f"(default: {','.join(SQUARE_COLOURS)})")
     args = parser.parse_args(argv)
-    counts = write(args.out, args.worlds, args.seed, args.image_size, args.scene)
+    colours = None if args.colours is None else tuple(c.strip() for c in args.colours.split(",") if c.strip())
+    counts = write(args.out, args.worlds, args.seed, args.image_size, args.scene, colours)
     print(f"{DATASET}: {counts['train']} train and {counts['val']} val episodes in {Path(args.out) / 'tfds'}")
     return counts
 

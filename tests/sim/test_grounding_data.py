@@ -123,3 +123,20 @@ def test_the_squares_scene_from_the_command_line_and_an_unknown_scene_refused(tm
     with pytest.raises(grounding_data.GroundingDataError, match="scene must be one of worlds, squares, got 'dots'"):
         grounding_data.write(tmp_path / "x", worlds=11, scene="dots")
     assert not (tmp_path / "x").exists()
+
+
+def test_the_squares_palette_is_chosen_and_a_bad_one_refused(tmp_path):
+    palette = ("red", "blue")
+    for index in range(10):
+        names = {e.instructions[0].split()[3] for e in grounding_data.squares_episodes(index, 0, 16, palette)}
+        assert names == set(palette)  # both squares, each of its own palette colour
+    counts = grounding_data.main([f"--out={tmp_path / 'two'}", "--worlds=11", "--image_size=16", "--scene=squares",
+                                  "--colours=red, blue"])
+    assert counts == {"train": 18, "val": 4}
+    for colours, message in ((("red",), "two or more distinct names"), (("red", "pink"), "got red, pink"),
+                             (("red", "red"), "two or more distinct")):
+        with pytest.raises(grounding_data.GroundingDataError, match=message):
+            grounding_data.write(tmp_path / "bad", worlds=11, scene="squares", colours=colours)
+    with pytest.raises(grounding_data.GroundingDataError, match="colours applies to scene 'squares' only"):
+        grounding_data.write(tmp_path / "bad", worlds=11, colours=palette)
+    assert not (tmp_path / "bad").exists()
