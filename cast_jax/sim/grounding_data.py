@@ -35,7 +35,7 @@ from cast_jax.errors import InputError
 from cast_jax.outputs import check_fresh, staged
 from cast_jax.sim.constants import CAMERA_FOV, WAYPOINT_SPACING, WORLD_KINDS
 from cast_jax.sim.grounding import pair_visible
-from cast_jax.sim.labeler import command_toward, primitive_path
+from cast_jax.sim.labeler import bearing_chunk, chunk_path, command_toward, primitive_chunk
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.render import Renderer
 from cast_jax.sim.world import COLOURS, SceneObject, World
@@ -46,6 +46,7 @@ MAX_DISTANCE = 8.0  # metres from the robot to either object of the pair
 POSE_TRIES = 8  # random poses tried per pair and world
 STREAM = 11  # the seed stream of these worlds, apart from the benchmark's and the generated data's
 SCENES = ("worlds", "squares")
+LABELS = ("command", "bearing")
 SQUARE_COLOURS = ("red", "green", "blue", "yellow", "purple", "orange", "black", "white")
 SQUARE_GAP = 3 / 16  # of the image width: the least horizontal distance between the two squares' left edges
 
@@ -83,16 +84,27 @@ def pair_poses(world: World, a: SceneObject, b: SceneObject, rng: np.random.Gene
             yield pose, angles
 
 
-def labelled_frame(episode_id: str, image: bytes, pose: np.ndarray, instruction: str, angle: float) -> schema.Episode:
-    """One encoded frame at pose (x, y, yaw) with `instruction` and, as its future, the canonical path of the atomic
-    command toward `angle` (radians, left positive)."""
-    path = primitive_path(pose, command_toward(angle), WAYPOINT_SPACING)
+def label_chunk(angle: float, labels: str) -> np.ndarray:
+    """[H, 2] the chunk toward something at `angle` (radians, left positive): "command", the canonical motion of
+    the atomic command toward it (five motions); "bearing", the arc that heads for it exactly."""
+    if labels == "bearing":
+        return bearing_chunk(angle)
+    if labels == "command":
+        return primitive_chunk(command_toward(angle))
+    raise GroundingDataError(f"labels must be one of {', '.join(LABELS)}, got {labels!r}")
+
+
+def labelled_frame(episode_id: str, image: bytes, pose: np.ndarray, instruction: str, angle: float,
+                   labels: str = "command") -> schema.Episode:
+    """One encoded frame at pose (x, y, yaw) with `instruction` and, as its future, the path of
+    `label_chunk(angle, labels)`."""
+    path = chunk_path(pose, label_chunk(angle, labels), WAYPOINT_SPACING)
     yaws = schema.headings(np.vstack([pose[:2], path]), pose[2], 1e-3 * WAYPOINT_SPACING)[1:]
     return schema.hindsight_episode(episode_id, DATASET, [image], pose[None, :2], pose[None, 2], [instruction],
                                     WAYPOINT_SPACING, future_positions=path, future_yaws=yaws)
 
 
-def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episode]:
+def world_episodes(index: int, seed: int, image_size: int, labels: str = "command") -> list[schema.Episode]:
     """The episodes of world `index` (kinds in turn): two per pose, one per name of its pair."""
     kind = WORLD_KINDS[index % len(WORLD_KINDS)]
     world_seed = int(np.random.SeedSequence([seed, index, STREAM]).generate_state(1)[0])
@@ -104,12 +116,12 @@ def world_episodes(index: int, seed: int, image_size: int) -> list[schema.Episod
             image = schema.encode_image(renderer.render(pose))
             for obj, angle in zip((a, b), angles, strict=True):
                 out.append(labelled_frame(f"{kind}/{index}/{len(out)}", image, pose,
-                                          f"move to the {obj.colour} {obj.kind}", angle))
+                                          f"move to the {obj.colour} {obj.kind}", angle, labels))
     return out
 
 
 def squares_episodes(index: int, seed: int, image_size: int,
-                     palette: tuple[str, ...] = SQUARE_COLOURS) -> list[schema.Episode]:
+                     palette: tuple[str, ...] = SQUARE_COLOURS, labels: str = "command") -> list[schema.Episode]:
     """The two episodes of squares image `index`: two squares (1/8 of the image wide) of two of `palette`'s colours
     at one height, left edges at least SQUARE_GAP apart, each named once; the robot at the origin facing +x."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index, STREAM, 1]))
@@ -128,18 +140,21 @@ def squares_episodes(index: int, seed: int, image_size: int,
     focal = (n / 2) / np.tan(CAMERA_FOV / 2)
     for colour, left in zip(colours, lefts, strict=True):
         angle = float(np.arctan((n / 2 - (left + side / 2)) / focal))  # left of the image centre is positive
-        out.append(labelled_frame(f"squares/{index}/{len(out)}", encoded, pose, f"move to the {colour} couch", angle))
+        out.append(labelled_frame(f"squares/{index}/{len(out)}", encoded, pose, f"move to the {colour} couch", angle,
+                                  labels))
     return out
 
 
 def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, scene: str = "worlds",
-          colours: tuple[str, ...] | None = None) -> dict[str, int]:
+          colours: tuple[str, ...] | None = None, labels: str = "command") -> dict[str, int]:
     """Writes `out/tfds/sim_grounding/1.0.0` from `worlds` seeded worlds (or squares images, their colours drawn
     from `colours`, all of SQUARE_COLOURS by default); returns the episode count per split."""
     problems = [f"{name} must be >= {low}, got {value}" for name, value, low in
                 (("worlds", worlds, VAL_EVERY + 1), ("seed", seed, 0), ("image_size", image_size, 8)) if value < low]
     if scene not in SCENES:
         problems.append(f"scene must be one of {', '.join(SCENES)}, got {scene!r}")
+    if labels not in LABELS:
+        problems.append(f"labels must be one of {', '.join(LABELS)}, got {labels!r}")
     if colours is not None:
         unknown = [c for c in colours if c not in SQUARE_COLOURS]
         if scene != "squares":
@@ -154,8 +169,8 @@ def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, sce
     splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
     palette = tuple(dict.fromkeys(colours or SQUARE_COLOURS))
     for index in tqdm(range(worlds), desc=f"grounding {scene}", unit="image" if scene == "squares" else "world"):
-        episodes = (squares_episodes(index, seed, image_size, palette) if scene == "squares"
-                    else world_episodes(index, seed, image_size))
+        episodes = (squares_episodes(index, seed, image_size, palette, labels) if scene == "squares"
+                    else world_episodes(index, seed, image_size, labels))
         splits["val" if index % VAL_EVERY == 0 else "train"] += episodes
     with staged(out, label) as scratch:
         schema.write_episodes(scratch / "tfds", DATASET, splits,
@@ -175,9 +190,12 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
                         help="worlds: poses facing coloured pairs; squares: two coloured squares on grey")
     parser.add_argument("--colours", default=None, help="squares only: the colours to draw from, comma-separated "
                                                          f"(default: {','.join(SQUARE_COLOURS)})")
+    parser.add_argument("--labels", default="command", choices=LABELS,
+                        help="command: the atomic command's canonical motion toward the named object; "
+                             "bearing: the arc that heads for it exactly")
     args = parser.parse_args(argv)
     colours = None if args.colours is None else tuple(c.strip() for c in args.colours.split(",") if c.strip())
-    counts = write(args.out, args.worlds, args.seed, args.image_size, args.scene, colours)
+    counts = write(args.out, args.worlds, args.seed, args.image_size, args.scene, colours, args.labels)
     print(f"{DATASET}: {counts['train']} train and {counts['val']} val episodes in {Path(args.out) / 'tfds'}")
     return counts
 

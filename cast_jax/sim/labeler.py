@@ -60,18 +60,38 @@ def command_toward(bearing: float) -> AtomicCommand:
     return AtomicCommand[f"ADJUST_{side}"] if abs(bearing) > VEER_BEARING else AtomicCommand.GO_FORWARD
 
 
-def primitive_chunk(command: AtomicCommand, horizon: int = ACTION_HORIZON) -> np.ndarray:
-    """[horizon, 2] the canonical motion for `command` as a chunk: robot-frame per-step deltas in waypoint-spacing
-    units (an arc of constant curvature and speed)."""
-    total_turn, speed = _PRIMITIVES[command]
+def arc_chunk(total_turn: float, speed: float, horizon: int = ACTION_HORIZON) -> np.ndarray:
+    """[horizon, 2] robot-frame per-step deltas (waypoint-spacing units) of an arc of constant curvature and speed
+    whose heading turns by `total_turn` radians over the chunk."""
     heading = total_turn * (np.arange(horizon) + 0.5) / horizon
     return speed * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+
+
+def primitive_chunk(command: AtomicCommand, horizon: int = ACTION_HORIZON) -> np.ndarray:
+    """[horizon, 2] the canonical motion for `command` as a chunk (an arc, `arc_chunk`)."""
+    return arc_chunk(*_PRIMITIVES[command], horizon)
+
+
+def bearing_chunk(bearing: float, horizon: int = ACTION_HORIZON) -> np.ndarray:
+    """[horizon, 2] the arc that heads for something at `bearing` (radians, left positive) exactly: its heading
+    turns by twice the bearing, so the chunk's end lies on the line of sight, at most a quarter turn (TURN_LEFT's),
+    the speed falling from GO_FORWARD's to TURN_LEFT's as the turn grows. Unlike `command_toward`'s five motions
+    it tells every bearing apart, so a model must find where the object is, not only on which side."""
+    quarter, slow = _PRIMITIVES[AtomicCommand.TURN_LEFT]
+    fast = _PRIMITIVES[AtomicCommand.GO_FORWARD][1]
+    turn = float(np.clip(2.0 * bearing, -quarter, quarter))
+    return arc_chunk(turn, fast + (slow - fast) * abs(turn) / quarter, horizon)
+
+
+def chunk_path(pose: np.ndarray, chunk: np.ndarray, spacing: float) -> np.ndarray:
+    """World positions [H, 2] of a robot-frame chunk [H, 2] (waypoint-spacing units) driven from pose (x, y, yaw)."""
+    return geometry.to_world_frame(np.cumsum(spacing * chunk, axis=0), pose)
 
 
 def primitive_path(pose: np.ndarray, command: AtomicCommand, spacing: float,
                    horizon: int = ACTION_HORIZON) -> np.ndarray:
     """World positions (horizon, 2) of the canonical motion for `command` from `pose`."""
-    return geometry.to_world_frame(np.cumsum(spacing * primitive_chunk(command, horizon), axis=0), pose)
+    return chunk_path(pose, primitive_chunk(command, horizon), spacing)
 
 
 class OracleLabeler:

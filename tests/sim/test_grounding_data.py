@@ -140,3 +140,23 @@ def test_the_squares_palette_is_chosen_and_a_bad_one_refused(tmp_path):
     with pytest.raises(grounding_data.GroundingDataError, match="colours applies to scene 'squares' only"):
         grounding_data.write(tmp_path / "bad", worlds=11, colours=palette)
     assert not (tmp_path / "bad").exists()
+
+
+def test_bearing_labels_head_for_the_named_square_exactly():
+    from cast_jax.sim.world import COLOURS
+
+    for index in range(10):
+        command = grounding_data.squares_episodes(index, 0, 64)
+        bearing = grounding_data.squares_episodes(index, 0, 64, labels="bearing")
+        for c, b in zip(command, bearing, strict=True):
+            assert c.images == b.images and c.instructions == b.instructions  # the same frames, other futures
+            image = np.asarray(Image.open(io.BytesIO(b.images[0])).convert("RGB")).astype(int)
+            near = np.abs(image - COLOURS[b.instructions[0].split()[3]]).sum(-1) < 60
+            centre = np.nonzero(near.sum(axis=0) >= 4)[0].mean() + 0.5
+            angle = np.arctan((32 - centre) / 32)  # 90 degree field of view: the focal length is half the width
+            assert abs(grounding.chunk_bearing(_decode(b)) - angle) < 0.05  # JPEG blurs the square's edges
+        assert grounding.chunk_bearing(_decode(bearing[0])) != grounding.chunk_bearing(_decode(bearing[1]))
+    with pytest.raises(grounding_data.GroundingDataError, match="labels must be one of command, bearing, got 'x'"):
+        grounding_data.label_chunk(0.1, "x")
+    with pytest.raises(grounding_data.GroundingDataError, match="labels must be one of"):
+        grounding_data.write("/nonexistent/never", worlds=11, labels="x")
