@@ -107,10 +107,11 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.data.counterfactual_label_frames = 1
         # More steps do not help: on a 6000-step schedule 10/81 at 4000, 7/81 at 5000, 6/81 at 6000 (validation loss
         # flat at 1.90 from 5000).
-        # The model itself does not bind a colour word to the image: trained on cast_jax.sim.grounding_data alone (each
-        # frame labelled once per name of the coloured pair in view) it heads for one of the pair, not the named one
-        # (grounding probe 40-64% over 500-2000 steps, two learning rates), and it fails the same way on two coloured
-        # squares on grey (--scene=squares: 50%): README, steerability.
+        # The model does not bind a colour word to the image on this recipe's labels: trained on
+        # cast_jax.sim.grounding_data alone (each frame labelled once per name of the coloured pair in view, with the
+        # atomic command's canonical motion) it heads for one of the pair, not the named one (grounding probe 40-64%),
+        # and two coloured squares on grey stay at 50% too. The same model learns it on the squares within 600 steps
+        # when the target is where the square is (its column) instead of one of five commands: README, steerability.
         c.num_steps = 4000
         c.eval_interval = 1000
         c.save_interval = 1000

@@ -1,7 +1,7 @@
 """A dense grounding dataset: can a model learn to tell two objects apart by colour at all?
 
     python -m cast_jax.sim.grounding_data --out=DIR [--worlds=2400] [--seed=0] [--image_size=64]
-        [--scene=worlds|squares] [--colours=red,blue,...]
+        [--scene=worlds|squares] [--colours=red,blue,...] [--labels=command|bearing]
 
 writes the RLDS dataset ``DIR/tfds/sim_grounding/1.0.0`` (CAST schema, hindsight branch): single-frame episodes
 from poses facing a coloured pair of same-kind objects ("the red couch" and "the green couch") with both in view,
@@ -15,8 +15,11 @@ grounding" from "the model does not learn it from any data". The worlds are seed
 `--scene=squares` takes the world away: two coloured squares on a grey background, one image per "world", named
 "the <colour> couch" so the benchmark's vocabulary covers them, with the command toward the named square as seen
 through the benchmark's camera (90 degree field of view). A model that fails even there fails at binding itself.
-`--colours` draws the squares from a subset of the palette: a binding curriculum's first stage (two colours are
-learned long before eight, and a model that binds two learns the rest far faster than from scratch).
+`--labels=bearing` labels every frame with the arc that heads for the named object exactly
+(`labeler.bearing_chunk`) instead of the canonical motion of one of five atomic commands: a target that says where
+the object is, which a model can only meet by finding it. `--colours` draws the squares from a subset of the
+palette: a binding curriculum's first stage (two colours are learned long before eight, and a model that binds two
+learns the rest far faster than from scratch).
 """
 
 from __future__ import annotations
