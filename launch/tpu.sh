@@ -61,7 +61,9 @@ case "$cmd" in
       tar -xzf cast_jax.tar.gz -C $REMOTE_DIR; ${venv}bash $REMOTE_DIR/launch/worker_env.sh" | tee "$tmp/prepare.out"
     # Every worker must run the same versions: the pod's processes would otherwise disagree in ways that
     # show up far from the cause (a different jax on one host, a stray PYTHONPATH).
-    prints="$(grep '^cast_jax-env ' "$tmp/prepare.out" | sort -u || true)"
+    # The workers print at once into one stream, so a record may run on from another's: take the records, not lines.
+    prints="$(grep -oE 'cast_jax-env worker=[0-9]+ python=[^ ]+ jax=[^ ]+ packages=[0-9a-f]{16}' "$tmp/prepare.out" \
+      | sort -u || true)"
     workers="$("${GCLOUD[@]}" describe "$name" "${COMMON[@]}" --format='value(networkEndpoints.len())')"
     [ "$(printf '%s\n' "$prints" | grep -c . || true)" = "$workers" ] || {
       echo "error: prepare: expected an environment line from each of the $workers workers, got:" >&2
