@@ -24,9 +24,8 @@ from cast_jax.atomic_commands import AtomicCommand
 from cast_jax.augment.ingest import Trajectory
 from cast_jax.errors import ConfigError, InputError
 from cast_jax.policies import AtomicPolicy
-from cast_jax.sim import geometry
 from cast_jax.sim.constants import ACTION_HORIZON, ROBOT_RADIUS
-from cast_jax.sim.labeler import primitive_chunk
+from cast_jax.sim.labeler import chunk_path, primitive_chunk
 from cast_jax.sim.scene import read_scene
 from cast_jax.sim.world import World
 
@@ -86,7 +85,7 @@ class PlannerActions:
     def __call__(self, traj: Trajectory, frame: int, command: str, seed: int) -> np.ndarray | None:
         chunk = primitive_chunk(AtomicCommand(command), self.horizon)
         pose = np.array([*traj.positions[frame], traj.yaws[frame]])
-        path = geometry.to_world_frame(np.cumsum(traj.spacing * chunk, axis=0), pose)
+        path = chunk_path(pose, chunk, traj.spacing)
         if self._world(traj).clearance(path).min() < ROBOT_RADIUS:
             return None
         return chunk

@@ -4,6 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cast_jax.atomic_commands import AtomicCommand
+from cast_jax.sim.grounding import chunk_bearing
 from cast_jax.sim.labeler import OracleLabeler, bearing_chunk, command_toward, primitive_chunk
 from cast_jax.sim.scene import Scene, read_scene, sightings, world_from_dict, world_to_dict
 
@@ -136,10 +137,9 @@ def test_scene_round_trip_and_errors(room, tmp_path):
 @given(st.floats(-1.2, 1.2))
 def test_bearing_chunk_ends_on_the_line_of_sight(bearing: float):
     chunk = bearing_chunk(bearing)
-    end = chunk.sum(axis=0)
     quarter = primitive_chunk(AtomicCommand.TURN_LEFT)
     if abs(bearing) <= np.pi / 4:  # within a quarter turn: the chord of an arc turning by 2b points at b
-        np.testing.assert_allclose(np.arctan2(end[1], end[0]), bearing, atol=0.02)
+        np.testing.assert_allclose(chunk_bearing(chunk), bearing, atol=0.02)
     else:  # beyond it: TURN_LEFT's motion (or its mirror)
         np.testing.assert_allclose(chunk, quarter * [1.0, np.sign(bearing)], atol=1e-12)
     assert np.allclose(bearing_chunk(-bearing), chunk * [1.0, -1.0])  # mirror-symmetric
@@ -149,5 +149,5 @@ def test_bearing_chunk_ends_on_the_line_of_sight(bearing: float):
 def test_bearing_chunks_tell_apart_what_commands_lump_together():
     bearings = np.linspace(0.13, 0.34, 5)  # all ADJUST_LEFT
     assert {command_toward(b) for b in bearings} == {AtomicCommand.ADJUST_LEFT}
-    ends = np.array([np.arctan2(*bearing_chunk(b).sum(axis=0)[::-1]) for b in bearings])
+    ends = np.array([chunk_bearing(bearing_chunk(b)) for b in bearings])
     assert np.all(np.diff(ends) > 0.03)
