@@ -19,18 +19,15 @@ from cast_jax.tokenizers import vocab
 RULES: tuple[str, ...] = ("argmax", "median")
 
 
-def _pick(logits: jax.Array, rng: jax.Array, temperature: float, logits_mask: jax.Array | None,
-          rule: str = "argmax") -> jax.Array:
-    """logits [B, V] -> int32 [B]: a sample at `temperature` > 0; at 0, the `rule`'s token:
+def _pick(logits: jax.Array, rng: jax.Array, temperature: float, rule: str = "argmax") -> jax.Array:
+    """logits [B, K] -> int32 [B], an index into the K candidates: a sample at `temperature` > 0; at 0, the
+    `rule`'s candidate:
 
-    "argmax": the most likely token.
-    "median": the token where the cumulative probability, in id order over the allowed tokens, first reaches
-      one half. For ordinal tokens (action bins) this is the point estimate with the least expected absolute
-      error; argmax picks the narrowest peak instead, e.g. "straight ahead" when most of the mass is spread
-      over the many bins of a turn.
+    "argmax": the most likely one.
+    "median": the one where the cumulative probability, in candidate order, first reaches one half. For ordinal
+      tokens (action bins) this is the point estimate with the least expected absolute error; argmax picks the
+      narrowest peak instead, e.g. "straight ahead" when most of the mass is spread over the many bins of a turn.
     """
-    if logits_mask is not None:
-        logits = jnp.where(logits_mask, logits, -jnp.inf)
     if temperature > 0.0:
         return jax.random.categorical(rng, logits / temperature, axis=-1).astype(jnp.int32)
     if rule == "median":
@@ -51,7 +48,7 @@ def generate(
     max_new_tokens: int,
     temperature: float = 0.0,
     rng: jax.Array | None = None,
-    logits_mask: jax.Array | None = None,
+    token_ids: jax.Array | None = None,
     rule: str = "argmax",
     eos_id: int = vocab.EOS_ID,
     use_cache: bool = True,
@@ -64,8 +61,9 @@ def generate(
       image: [B, S, S, 3]; tokens, input_mask, mask_ar: [B, T], prompts padded at the end.
       temperature: 0 for deterministic decoding by `rule`, > 0 for sampling.
       rng: key for sampling (required when temperature > 0); step i uses the i-th split of it on either path.
-      logits_mask: optional bool [V]; False entries are never emitted (e.g. only action tokens + EOS).
-      rule: "argmax" or "median" (`_pick`); the median needs ordinal allowed tokens (the action bins).
+      token_ids: optional int [K], ascending: the only tokens that may be emitted (e.g. the action bins). Only
+        their embedding rows are projected, so a step reads K rows of the vocabulary instead of all V.
+      rule: "argmax" or "median" (`_pick`); the median needs ordinal `token_ids` (the action bins).
       use_cache: KV cache (prefill + one-token steps) or full recomputation of the sequence at every step.
 
     Returns:
@@ -76,19 +74,24 @@ def generate(
     if rule not in RULES:
         raise ValueError(f"unknown decoding rule {rule!r}; expected one of {RULES}")
     keys = jax.random.split(jax.random.key(0) if rng is None else rng, max_new_tokens)
-    pick = functools.partial(_pick, temperature=temperature, logits_mask=logits_mask, rule=rule)
+    choose = functools.partial(_pick, temperature=temperature, rule=rule)
+    if token_ids is None:
+        pick = choose
+    else:
+        token_ids = jnp.asarray(token_ids, jnp.int32)
+        pick = lambda logits, key: token_ids[choose(logits, key)]
     run = _cached if use_cache else _recomputed
-    out = run(model, params, image, tokens, input_mask, mask_ar, keys, pick)  # [B, max_new_tokens]
+    out = run(model, params, image, tokens, input_mask, mask_ar, keys, pick, token_ids)  # [B, max_new_tokens]
     # Everything after an example's first EOS becomes PAD (the loops keep stepping those rows harmlessly).
     after_eos = jnp.cumsum(out == eos_id, axis=1) - (out == eos_id) > 0
     return jnp.where(after_eos, vocab.PAD_ID, out)
 
 
-def _cached(model, params, image, tokens, input_mask, mask_ar, keys, pick) -> jax.Array:
+def _cached(model, params, image, tokens, input_mask, mask_ar, keys, pick, token_ids) -> jax.Array:
     variables = {"params": params}
     prompt_len = model.config.vision.num_patches + tokens.shape[1]
     logits, cache, cache_mask, position = model.apply(
-        variables, image, tokens, input_mask, mask_ar, prompt_len + len(keys), method=PaliGemma.prefill
+        variables, image, tokens, input_mask, mask_ar, prompt_len + len(keys), token_ids, method=PaliGemma.prefill
     )
     first = pick(logits, keys[0])
 
@@ -96,7 +99,8 @@ def _cached(model, params, image, tokens, input_mask, mask_ar, keys, pick) -> ja
         token, cache, cache_mask = carry
         t, key = xs
         logits, cache, cache_mask = model.apply(
-            variables, token, cache, cache_mask, position + t, prompt_len + t, method=PaliGemma.decode_step
+            variables, token, cache, cache_mask, position + t, prompt_len + t, token_ids,
+            method=PaliGemma.decode_step,
         )
         new = pick(logits, key)
         return (new, cache, cache_mask), new
@@ -105,7 +109,7 @@ def _cached(model, params, image, tokens, input_mask, mask_ar, keys, pick) -> ja
     return jnp.concatenate([first[:, None], rest.T], axis=1)
 
 
-def _recomputed(model, params, image, tokens, input_mask, mask_ar, keys, pick) -> jax.Array:
+def _recomputed(model, params, image, tokens, input_mask, mask_ar, keys, pick, token_ids) -> jax.Array:
     b, t = tokens.shape
     n = len(keys)
     seq = jnp.pad(tokens, ((0, 0), (0, n)))
@@ -118,7 +122,8 @@ def _recomputed(model, params, image, tokens, input_mask, mask_ar, keys, pick) -
         i, key = xs
         # The last real token so far: the prompt's last one, then each newly appended one (at slot t + i - 1).
         pos = jnp.where(i == 0, last, t + i - 1)
-        logits = model.apply({"params": params}, image, seq, seq_input, seq_ar, pos[:, None].astype(jnp.int32))
+        logits = model.apply({"params": params}, image, seq, seq_input, seq_ar, pos[:, None].astype(jnp.int32),
+                             token_ids)
         new = pick(logits[:, 0], key)
         seq = jax.lax.dynamic_update_slice_in_dim(seq, new[:, None], t + i, axis=1)
         seq_input = jax.lax.dynamic_update_slice_in_dim(seq_input, jnp.ones((b, 1), bool), t + i, axis=1)

@@ -129,8 +129,12 @@ class FeedForward(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         gating = self.param("gating_einsum", _init(1, 2, (0,)), (2, self.width, self.mlp_dim), self.param_dtype)
         linear = self.param("linear", _init(0, 1), (self.mlp_dim, self.width), self.param_dtype)
-        gate_up = jnp.einsum("BTD,CDF->CBTF", x, gating.astype(self.dtype))
-        hidden = nn.gelu(gate_up[0], approximate=True) * gate_up[1]
+        # Two einsums, not one over "CDF": with the slot axis ahead of D, XLA's CPU dot needs the [2, D, F]
+        # weight transposed and copies it on every call (most of a one-token decoding step's time).
+        gating = gating.astype(self.dtype)
+        gate = jnp.einsum("BTD,DF->BTF", x, gating[0])
+        up = jnp.einsum("BTD,DF->BTF", x, gating[1])
+        hidden = nn.gelu(gate, approximate=True) * up
         return jnp.einsum("BTF,FD->BTD", hidden, linear.astype(self.dtype))
 
 
@@ -169,10 +173,11 @@ class Embedder(nn.Module):
         x = jnp.take(self.input_embedding, tokens, axis=0).astype(self.dtype)
         return x * jnp.sqrt(jnp.asarray(self.width, jnp.float32)).astype(self.dtype)
 
-    def decode(self, x: jax.Array) -> jax.Array:
-        """[..., D] -> [..., V] float32 logits through the tied embedding."""
-        return jnp.einsum("...D,VD->...V", x, self.input_embedding.astype(self.dtype),
-                          preferred_element_type=jnp.float32)
+    def decode(self, x: jax.Array, token_ids: jax.Array | None = None) -> jax.Array:
+        """[..., D] -> [..., V] float32 logits through the tied embedding, or [..., K] for `token_ids` int [K]
+        (only those rows are projected: decoding that may emit K of V tokens need not read the other rows)."""
+        table = self.input_embedding if token_ids is None else jnp.take(self.input_embedding, token_ids, axis=0)
+        return jnp.einsum("...D,VD->...V", x, table.astype(self.dtype), preferred_element_type=jnp.float32)
 
 
 class Gemma(nn.Module):
@@ -225,6 +230,6 @@ class Gemma(nn.Module):
         x, cache = self.layers(x.astype(self.dtype), cache, positions, mask, cache_index)
         return self.final_norm(x), cache
 
-    def logits(self, hidden: jax.Array) -> jax.Array:
-        return self.embedder.decode(hidden)
+    def logits(self, hidden: jax.Array, token_ids: jax.Array | None = None) -> jax.Array:
+        return self.embedder.decode(hidden, token_ids)
 

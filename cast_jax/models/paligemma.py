@@ -101,6 +101,7 @@ class PaliGemma(nn.Module):
         input_mask: jax.Array,
         mask_ar: jax.Array,
         logits_positions: jax.Array | None = None,
+        token_ids: jax.Array | None = None,
     ) -> jax.Array:
         """Next-token logits.
 
@@ -109,9 +110,10 @@ class PaliGemma(nn.Module):
           tokens: int [B, T]; input_mask, mask_ar: bool [B, T] (see tokenizers/prompt.py).
           logits_positions: optional int [B, M] indices into the *text* sequence; only those rows are projected
             onto the vocabulary (the V-wide matmul dominates otherwise). Row j predicts token j + 1.
+          token_ids: optional int [K]: project onto these vocabulary rows only.
 
         Returns:
-          float32 logits [B, T, V], or [B, M, V] with `logits_positions`.
+          float32 logits [B, T, V], or [B, M, V] with `logits_positions`; K instead of V with `token_ids`.
         """
         x, full_input_mask, full_mask_ar = self._embed_sequence(image, tokens, input_mask, mask_ar)
         mask = attention.make_attention_mask(full_input_mask, full_mask_ar)
@@ -119,16 +121,18 @@ class PaliGemma(nn.Module):
         hidden = hidden[:, -tokens.shape[1]:]
         if logits_positions is not None:
             hidden = jnp.take_along_axis(hidden, logits_positions[..., None], axis=1)
-        return self.llm.logits(hidden)
+        return self.llm.logits(hidden, token_ids)
 
     def prefill(
-        self, image: jax.Array, tokens: jax.Array, input_mask: jax.Array, mask_ar: jax.Array, cache_size: int
+        self, image: jax.Array, tokens: jax.Array, input_mask: jax.Array, mask_ar: jax.Array, cache_size: int,
+        token_ids: jax.Array | None = None,
     ) -> tuple[jax.Array, KVCache, jax.Array, jax.Array]:
         """Runs the prompt (padded at the end) into a fresh KV cache of `cache_size` >= P + T slots.
 
         Returns:
-          logits [B, V] after the last real token, the cache, cache_mask bool [B, cache_size] (filled slots),
-          and next_position int [B] (the position id of the first generated token).
+          logits [B, V] after the last real token ([B, K] over `token_ids` int [K] if given), the cache,
+          cache_mask bool [B, cache_size] (filled slots), and next_position int [B] (the position id of the
+          first generated token).
         """
         x, full_input_mask, full_mask_ar = self._embed_sequence(image, tokens, input_mask, mask_ar)
         b, length = full_input_mask.shape
@@ -139,20 +143,22 @@ class PaliGemma(nn.Module):
         cache = self.llm_cache(b, cache_size)
         hidden, cache = self.llm(x, attention.positions_from_mask(full_input_mask), mask, cache, 0)
         last = jnp.max(jnp.where(full_input_mask, jnp.arange(length), -1), axis=1)
-        logits = self.llm.logits(jnp.take_along_axis(hidden, last[:, None, None], axis=1)[:, 0])
+        logits = self.llm.logits(jnp.take_along_axis(hidden, last[:, None, None], axis=1)[:, 0], token_ids)
         cache_mask = jnp.pad(full_input_mask, ((0, 0), (0, pad)))
         return logits, cache, cache_mask, jnp.sum(full_input_mask, axis=1, dtype=jnp.int32)
 
     def decode_step(
-        self, token: jax.Array, cache: KVCache, cache_mask: jax.Array, position: jax.Array, cache_index: jax.Array
+        self, token: jax.Array, cache: KVCache, cache_mask: jax.Array, position: jax.Array, cache_index: jax.Array,
+        token_ids: jax.Array | None = None,
     ) -> tuple[jax.Array, KVCache, jax.Array]:
-        """Feeds one token per example at slot `cache_index`; returns logits [B, V], cache, cache_mask."""
+        """Feeds one token per example at slot `cache_index`; returns logits [B, V] ([B, K] over `token_ids`),
+        cache, cache_mask."""
         cache_mask = jax.lax.dynamic_update_slice_in_dim(
             cache_mask, jnp.ones((cache_mask.shape[0], 1), bool), cache_index, axis=1
         )
         x = self.llm.embed(token[:, None])
         hidden, cache = self.llm(x, position[:, None], cache_mask[:, None, :], cache, cache_index)
-        return self.llm.logits(hidden[:, 0]), cache, cache_mask
+        return self.llm.logits(hidden[:, 0], token_ids), cache, cache_mask
 
     def llm_cache(self, batch_size: int, cache_size: int) -> KVCache:
         t = self.config.text

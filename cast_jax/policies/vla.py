@@ -32,7 +32,7 @@ def action_tokens(model: PaliGemma, params: Any, batch: VLABatch, action: BinAct
     the action bins, from a prompt-only batch."""
     return decode.generate(model, params, batch.image, batch.tokens, batch.input_mask, batch.mask_ar,
                            max_new_tokens=action.num_tokens, rule=rule,
-                           logits_mask=jnp.asarray(action.logits_mask(model.config.vocab_size)))
+                           token_ids=jnp.asarray(action.token_ids()))
 
 
 class VLAPolicy:

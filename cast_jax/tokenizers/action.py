@@ -109,12 +109,10 @@ class BinActionTokenizer:
             values, valid = xp.flip(values, axis=-2), xp.flip(valid, axis=-2)
         return values, valid
 
-    def logits_mask(self, vocab_size: int) -> np.ndarray:
-        """bool [vocab_size]: the tokens constrained decoding may emit (the action bins; a chunk has a fixed
-        length, so EOS never needs to be chosen)."""
-        mask = np.zeros(vocab_size, bool)
-        mask[self.first_token_id:self.first_token_id + self.num_bins] = True
-        return mask
+    def token_ids(self) -> np.ndarray:
+        """int32 [num_bins], ascending: the tokens constrained decoding may emit (the action bins; a chunk has a
+        fixed length, so EOS never needs to be chosen)."""
+        return np.arange(self.first_token_id, self.first_token_id + self.num_bins, dtype=np.int32)
 
     def to_dict(self) -> dict[str, Any]:
         return {"format_version": FORMAT_VERSION, "type": "uniform_bins", **dataclasses.asdict(self)}

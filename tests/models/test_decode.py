@@ -51,10 +51,35 @@ def test_after_eos_only_padding():
     config = tiny_config()
     model, params = pg.PaliGemma(config), init(config)
     image, tokens, input_mask, _ = random_inputs(2, 5)
-    only_eos = jnp.zeros(config.vocab_size, bool).at[vocab.EOS_ID].set(True)
     out = decode.generate(model, params, image, tokens, input_mask, jnp.zeros_like(input_mask), max_new_tokens=4,
-                          logits_mask=only_eos)
+                          token_ids=jnp.asarray([vocab.EOS_ID]))
     np.testing.assert_array_equal(out, [[vocab.EOS_ID, 0, 0, 0]] * 2)
+
+
+def test_restricted_tokens_decode_as_the_masked_full_vocabulary(setup):
+    """`token_ids` projects only those embedding rows; the tokens chosen equal the full vocabulary's argmax with
+    every other logit masked out, on the cached and the recomputing path."""
+    model, params, image, tokens, input_mask, mask_ar = setup
+    ids = jnp.arange(40, 40 + 24, 2, dtype=jnp.int32)
+    kw = dict(max_new_tokens=6, token_ids=ids)
+    cached = np.asarray(decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw))
+    np.testing.assert_array_equal(
+        cached, decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw, use_cache=False))
+    assert set(np.unique(cached)) <= set(np.asarray(ids).tolist()) and len(np.unique(cached)) > 2
+    # Teacher-force the decoded tokens and take the masked argmax at each step from full logits.
+    n = tokens.shape[1]
+    lengths = np.asarray(input_mask.sum(axis=1))
+    seq = np.zeros((tokens.shape[0], n + 6), np.int32)
+    seq_mask = np.zeros_like(seq, bool)
+    seq_ar = np.arange(n + 6)[None] >= lengths[:, None]  # generated tokens attend causally
+    for b, length in enumerate(lengths):
+        seq[b, :length], seq[b, length:length + 6] = np.asarray(tokens[b, :length]), cached[b]
+        seq_mask[b, :length + 6] = True
+    rows = lengths[:, None] - 1 + np.arange(6)[None]
+    logits = np.asarray(model.apply({"params": params}, image, seq, seq_mask, seq_ar, rows))
+    masked = np.full_like(logits, -np.inf)
+    masked[..., np.asarray(ids)] = logits[..., np.asarray(ids)]
+    np.testing.assert_array_equal(np.argmax(masked, axis=-1), cached)
 
 
 def test_sampling_without_key_is_an_error(setup):
@@ -69,8 +94,7 @@ def test_median_rule_picks_the_bulk_not_the_narrow_peak():
     probs[3] = 0.3
     probs[6:16] = 0.07
     logits = jnp.log(jnp.asarray(probs / probs.sum()))[None]
-    mask = jnp.ones(16, bool).at[0].set(False)
-    pick = lambda rule: int(decode._pick(logits, jax.random.key(0), 0.0, mask, rule)[0])
+    pick = lambda rule: int(decode._pick(logits, jax.random.key(0), 0.0, rule)[0])
     assert pick("argmax") == 3
     assert pick("median") == 8  # cumulative 0.3, 0.37, 0.44, 0.51 at bins 3, 6, 7, 8
 
@@ -78,7 +102,7 @@ def test_median_rule_picks_the_bulk_not_the_narrow_peak():
 def test_median_equals_argmax_on_a_one_hot_distribution_and_cached_equals_full(setup):
     logits = jnp.full((2, 10), -30.0).at[0, 4].set(0.0).at[1, 9].set(0.0)
     for rule in decode.RULES:
-        np.testing.assert_array_equal(decode._pick(logits, jax.random.key(0), 0.0, None, rule), [4, 9])
+        np.testing.assert_array_equal(decode._pick(logits, jax.random.key(0), 0.0, rule), [4, 9])
     model, params, image, tokens, input_mask, mask_ar = setup
     kw = dict(max_new_tokens=6, rule="median")
     np.testing.assert_array_equal(decode.generate(model, params, image, tokens, input_mask, mask_ar, **kw),

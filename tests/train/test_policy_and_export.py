@@ -119,8 +119,8 @@ def test_greedy_decoding_sees_what_training_sees(reference_run, policy):
     tokens = batch.tokens.copy()
     np.put_along_axis(tokens, columns, decoded, axis=1)
     logits, _, _ = task._suffix_logits(params, dataclasses.replace(batch, tokens=tokens))
-    allowed = task.action_tokenizer.logits_mask(task.model_config.vocab_size)
-    forced = np.argmax(np.where(allowed, np.asarray(logits[:, :-1]), -np.inf), axis=-1)
+    allowed = task.action_tokenizer.token_ids()
+    forced = allowed[np.argmax(np.asarray(logits[:, :-1])[..., allowed], axis=-1)]
     assert len(np.unique(decoded)) > 3  # a constant output would make the comparison weak
     np.testing.assert_array_equal(forced, decoded)
 
