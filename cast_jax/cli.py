@@ -9,6 +9,10 @@ name a path the user gave: a checkpoint folder, a config file, a non-empty outpu
 ``error: <message>`` on stderr with exit code 2 and no traceback; a message of several lines continues
 on the lines after. Ctrl-C exits 130 with one short line. Anything else is a bug and keeps its traceback.
 
+Run as the process's entry point (``argv`` None, `main` defined in ``__main__``), it first restarts the process
+once with huge pages for large allocations where that helps (cast_jax/hugepages.py: a third of a CPU training
+step is page faults otherwise).
+
 ``CAST_JAX_DEBUG=1`` in the environment, or ``--debug`` anywhere on the command line (removed before
 `main` sees the arguments), re-raises user errors and Ctrl-C so that their traceback shows too.
 """
@@ -19,6 +23,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
+from cast_jax import hugepages
 from cast_jax.errors import InputError
 
 DEBUG_ENV = "CAST_JAX_DEBUG"
@@ -46,6 +51,8 @@ def run(main: Callable[[list[str]], object], argv: Sequence[str] | None = None) 
 
     `main` returns its exit code; None or any other value (evaluate's results) means success.
     """
+    if argv is None and getattr(main, "__module__", None) == "__main__":
+        hugepages.reexec_if_needed()
     args = list(sys.argv[1:] if argv is None else argv)
     debug = debug_requested(args)
     args = [a for a in args if a != DEBUG_FLAG]

@@ -4,5 +4,8 @@ source "$(dirname "$0")/env.sh" dev,parity,vlm
 # openpi's client, for the compatibility test only: it pins numpy < 2, so it is installed without its dependencies.
 pip install -q --no-deps openpi-client==0.1.2
 ruff check .
+# Huge pages for large allocations (cast_jax/hugepages.py) in pytest and every command it starts: the entry
+# points would otherwise restart themselves to get them.
+export GLIBC_TUNABLES="${GLIBC_TUNABLES:+$GLIBC_TUNABLES:}glibc.malloc.hugetlb=1"
 # worksteal: a worker that runs out takes half of the other's queue, so both finish together.
 python -m pytest -n 2 --dist worksteal "$@"

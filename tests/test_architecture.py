@@ -21,7 +21,7 @@ SOURCE = Path(__file__).resolve().parents[1] / PACKAGE
 # The root package's entry covers only its own __init__ (as a prefix it would cover everything).
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["cast_jax", "cast_jax.errors", "cast_jax.atomic_commands", "cast_jax.cli", "cast_jax.fs",
-              "cast_jax.outputs"]),
+              "cast_jax.hugepages", "cast_jax.outputs"]),
     # What a robot's computer runs: the serving wire format and the light client (numpy, websockets, msgpack).
     ("wire", ["cast_jax.serving", "cast_jax.serving.protocol", "cast_jax.client"]),
     ("libraries", ["cast_jax.tokenizers", "cast_jax.models", "cast_jax.weights", "cast_jax.data",
