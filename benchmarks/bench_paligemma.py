@@ -3,6 +3,10 @@ Hugging Face transformers on torch's CPU build, on the same machine in one run.
 
     python benchmarks/bench_paligemma.py [--steps=5] [--skip_torch]
 
+Like the entry points, it restarts itself with huge pages for large allocations (cast_jax/hugepages.py; both
+frameworks in the run get them); CAST_JAX_HUGEPAGES=0 measures without. The training step donates its state, as
+the trainer's does (torch's AdamW updates in place too).
+
 Prints one table: training step time (forward + backward + AdamW) and achieved FLOP/s as a fraction of a jitted
 2048x2048 float32 matmul measured in the same run, then the latency of decoding a 16-token action chunk with and
 without the KV cache, and transformers' generate on the same config. FLOPs per step come from XLA's cost analysis
@@ -12,6 +16,8 @@ of the cast_jax step (the same model math as the torch step, except where noted)
 from __future__ import annotations
 
 import argparse
+import functools
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -21,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from cast_jax import hugepages
 from cast_jax.models import decode
 from cast_jax.models import paligemma as pg
 from cast_jax.models.gemma import GemmaConfig
@@ -52,6 +59,25 @@ def matmul_flops_per_s(repeats: int = 10) -> float:
     return 2 * 2048**3 / timed(lambda: f(a).block_until_ready(), repeats)
 
 
+def forward_flops(config: pg.PaliGemmaConfig, batch: int, text_len: int, logit_rows: int) -> float:
+    """Model FLOPs of one forward pass (2 per multiply-add of every matmul, attention included), for `batch`
+    images with `text_len` text tokens each, projecting `logit_rows` rows per example onto the vocabulary.
+
+    Counted by hand because XLA's cost analysis counts a while loop's body once: the scanned layers would be
+    counted as one layer each (the figure this script printed before was about half the real one).
+    """
+    v, t = config.vision, config.text
+    n = v.num_patches
+    vision = n * v.patch_size**2 * 3 * v.width + v.depth * (n * (4 * v.width**2 + 2 * v.width * v.mlp_dim)
+                                                            + 2 * n * n * v.width)
+    seq = n + text_len
+    qkvo = t.width * t.head_dim * (2 * t.num_heads + 2 * t.num_kv_heads)
+    text = t.depth * (seq * (qkvo + 3 * t.width * t.mlp_dim) + 2 * seq * seq * t.num_heads * t.head_dim)
+    projector = n * v.width * t.width
+    logits = logit_rows * t.width * config.vocab_size
+    return 2.0 * batch * (vision + projector + text + logits)
+
+
 def make_batch(rng: np.random.Generator):
     image = rng.integers(0, 256, (BATCH, 224, 224, 3), dtype=np.uint8)
     first = BENCH.vocab.first_action_id
@@ -80,14 +106,14 @@ def jax_train_step(image, tokens, mask_ar, target_only: bool):
             logits = model.apply({"params": p}, image, tokens, input_mask, mask_ar)[:, PREFIX - 1:-1]
         return optax.softmax_cross_entropy_with_integer_labels(logits, targets).mean()
 
-    @jax.jit
+    @functools.partial(jax.jit, donate_argnums=(0, 1))
     def step(p, s):
         loss, grads = jax.value_and_grad(loss_fn)(p)
         updates, s = opt.update(grads, s, p)
         return optax.apply_updates(p, updates), s, loss
 
-    flops = step.lower(params, opt_state).compile().cost_analysis()
-    flops = (flops[0] if isinstance(flops, list) else flops).get("flops", float("nan"))
+    # Backward = twice the forward's matmuls; the optimizer's elementwise work is left out, as in MFU.
+    flops = 3 * forward_flops(BENCH, BATCH, PREFIX + SUFFIX, SUFFIX if target_only else PREFIX + SUFFIX)
     state = [params, opt_state]
 
     def run():
@@ -97,11 +123,14 @@ def jax_train_step(image, tokens, mask_ar, target_only: bool):
     return run, flops, (model, state)
 
 
-def jax_decode(model, params, image, tokens, cached: bool):
+def jax_decode(model, params, image, tokens, cached: bool, action_rows: bool):
+    """`action_rows`: constrained to the 128 action bins as `VLAPolicy.act` decodes (only those embedding rows
+    are projected), else over the whole vocabulary as a text model decodes."""
     prompt = jnp.asarray(tokens[:1, :PREFIX])
     mask = jnp.ones_like(prompt, bool)
+    ids = jnp.arange(BENCH.vocab.first_action_id, BENCH.vocab.first_action_id + 128) if action_rows else None
     return lambda: decode.generate(model, params, jnp.asarray(image[:1]), prompt, mask, jnp.zeros_like(mask),
-                                   max_new_tokens=NEW_TOKENS, use_cache=cached).block_until_ready()
+                                   max_new_tokens=NEW_TOKENS, use_cache=cached, token_ids=ids).block_until_ready()
 
 
 def torch_model():
@@ -141,6 +170,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5, help="timed repetitions per measurement (median)")
     parser.add_argument("--skip_torch", action="store_true", help="only measure cast_jax")
     args = parser.parse_args()
+    hugepages.reexec_if_needed()
     rng = np.random.default_rng(0)
     image, tokens, mask_ar = make_batch(rng)
     peak = matmul_flops_per_s()
@@ -152,8 +182,11 @@ def main() -> None:
         label = "cast_jax train step (logits at targets only)" if target_only else "cast_jax train step (all logits)"
         rows.append((label, seconds, flops / seconds / peak))
         params = state[0]
-    decode_rows = [("cast_jax decode, KV cache", timed(jax_decode(model, params, image, tokens, True), args.steps)),
-                   ("cast_jax decode, no cache", timed(jax_decode(model, params, image, tokens, False), args.steps))]
+    decode_rows = [
+        (f"cast_jax decode, {'KV cache' if cached else 'no cache'}, {'action rows' if rows else 'all logits'}",
+         timed(jax_decode(model, params, image, tokens, cached, rows), args.steps))
+        for rows in (True, False) for cached in (True, False)
+    ]
     if not args.skip_torch:
         torch, hf = torch_model()
         torch.set_num_threads(2)
@@ -179,6 +212,7 @@ def main() -> None:
             decode_rows.append((f"transformers generate, use_cache={use_cache}", timed(gen, args.steps)))
 
     print(f"\nbench config: {pg.count_params(params):,} parameters, batch {BATCH}, prefix {PREFIX}, suffix {SUFFIX}")
+    print(f"huge pages for large allocations: {'on' if 'hugetlb=1' in os.environ.get('GLIBC_TUNABLES', '') else 'off'}")
     print(f"jitted 2048x2048 f32 matmul: {peak / 1e9:.1f} GFLOP/s (reference for 'achieved')\n")
     print(f"{'training step':<48}{'median s':>10}{'achieved':>10}")
     for label, seconds, frac in rows:
