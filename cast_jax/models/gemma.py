@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from cast_jax.models import attention
-from cast_jax.models.common import REMAT_POLICIES
+from cast_jax.models.common import REMAT_POLICIES, gelu_tanh
 
 KVCache = tuple[jax.Array, jax.Array]  # (k, v), each [L, B, S, K, H]
 
@@ -134,7 +134,7 @@ class FeedForward(nn.Module):
         gating = gating.astype(self.dtype)
         gate = jnp.einsum("BTD,DF->BTF", x, gating[0])
         up = jnp.einsum("BTD,DF->BTF", x, gating[1])
-        hidden = nn.gelu(gate, approximate=True) * up
+        hidden = gelu_tanh(gate) * up
         return jnp.einsum("BTF,FD->BTD", hidden, linear.astype(self.dtype))
 
 

@@ -23,7 +23,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cast_jax.models.common import REMAT_POLICIES
+from cast_jax.models.common import REMAT_POLICIES, gelu_tanh
 
 LAYER_NORM_EPS = 1e-6
 
@@ -83,7 +83,7 @@ class MlpBlock(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = {"dtype": self.dtype, "param_dtype": self.param_dtype, "kernel_init": nn.initializers.xavier_uniform(),
               "bias_init": nn.initializers.normal(1e-6)}
-        h = nn.gelu(nn.Dense(self.mlp_dim, **kw)(x), approximate=True)
+        h = gelu_tanh(nn.Dense(self.mlp_dim, **kw)(x))
         return nn.Dense(x.shape[-1], **kw)(h)
 
 
