@@ -3,7 +3,9 @@
     python benchmarks/bench_sim.py [--frames=600] [--trajectories=12] [--image_size=128]
         [--pictures=docs]
 
-With --pictures, also writes docs/sim_frames.png (rendered frames from each world kind).
+Rendering is timed one frame per call (as closed-loop evaluation draws them) and in batches
+(`Renderer.render_many`, as the generator draws them). With --pictures, also writes
+docs/sim_frames.png (rendered frames from each world kind).
 """
 
 from __future__ import annotations
@@ -22,17 +24,21 @@ from cast_jax.sim.explore import explore
 from cast_jax.sim.render import Renderer
 
 
-def render_throughput(frames: int, image_size: int) -> float:
-    """Frames per second, rendering explored poses in one world of each kind."""
+def render_throughput(frames: int, image_size: int, batched: bool = False) -> float:
+    """Frames per second, rendering explored poses in one world of each kind (setup not timed)."""
     total, elapsed = 0, 0.0
     for kind in WORLD_KINDS:
         world = generate_world(kind, 0)
         poses = explore(world, np.random.default_rng(0))
         renderer = Renderer(world, image_size)
         n = frames // len(WORLD_KINDS)
+        picked = poses[np.arange(n) % len(poses)]
         start = time.perf_counter()
-        for i in range(n):
-            renderer.render(poses[i % len(poses)])
+        if batched:
+            renderer.render_many(picked)
+        else:
+            for pose in picked:
+                renderer.render(pose)
         elapsed += time.perf_counter() - start
         total += n
     return total / elapsed
@@ -70,6 +76,8 @@ def main() -> None:
     args = parser.parse_args()
     fps = render_throughput(args.frames, args.image_size)
     print(f"render: {fps:.0f} frames/s ({fps * 60:.0f} frames/min) at {args.image_size}px")
+    fps = render_throughput(args.frames, args.image_size, batched=True)
+    print(f"render_many: {fps:.0f} frames/s ({fps * 60:.0f} frames/min) at {args.image_size}px, in batches")
     per_min, frames = generation_throughput(args.trajectories, args.image_size)
     print(f"generate: {per_min:.1f} trajectories/min ({frames:.0f} frames each on average)")
     if args.pictures:

@@ -93,11 +93,13 @@ def _drive(world: World, path: np.ndarray, pose: np.ndarray, arrival: float,
         turn = float(np.clip(2.0 * max(speed, 0.3) * np.sin(alpha) / config.lookahead,
                              -config.max_turn_rate, config.max_turn_rate))
         steps = integrate_unicycle(pose, speed, turn, dt, 5)
+        clear = world.clearance(steps[:, :2]).min() >= ROBOT_RADIUS  # checked once per candidate
         for fallback in (-config.min_speed * config.speed, 0.0):  # too close ahead: back out, else turn on the spot
-            if world.clearance(steps[:, :2]).min() >= ROBOT_RADIUS:
+            if clear:
                 break
             steps = integrate_unicycle(pose, fallback, turn, dt, 5)
-        if world.clearance(steps[:, :2]).min() < ROBOT_RADIUS:
+            clear = world.clearance(steps[:, :2]).min() >= ROBOT_RADIUS
+        if not clear:
             break  # should not happen on a planned path; end the leg rather than collide
         pose = steps[-1]
         poses.append(pose)

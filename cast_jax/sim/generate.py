@@ -34,7 +34,7 @@ from cast_jax.sim.explore import ExplorerConfig, explore
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.planner import Planner
 from cast_jax.sim.render import Renderer
-from cast_jax.sim.scene import Scene, sightings, write_scene
+from cast_jax.sim.scene import Scene, trajectory_sightings, write_scene
 
 JPEG_QUALITY = 90
 MIN_IMAGE_SIZE = 8  # the renderer's smallest image
@@ -75,12 +75,12 @@ def write_trajectory(traj_dir: Path, kind: str, world_seed: int, image_size: int
     poses = explore(world, rng, config, Planner(world))
     renderer = Renderer(world, image_size, CAMERA_FOV, CAMERA_HEIGHT)
     traj_dir.mkdir(parents=True)
-    for i, pose in enumerate(poses):
-        Image.fromarray(renderer.render(pose)).save(traj_dir / f"{i}.jpg", quality=JPEG_QUALITY)
+    for i, image in enumerate(renderer.render_many(poses)):
+        Image.fromarray(image).save(traj_dir / f"{i}.jpg", quality=JPEG_QUALITY)
     with open(traj_dir / "traj_data.pkl", "wb") as f:
         pickle.dump({"position": np.ascontiguousarray(poses[:, :2], dtype=np.float64),
                      "yaw": np.ascontiguousarray(poses[:, 2], dtype=np.float64)}, f, protocol=4)
-    scene = Scene(world, tuple(sightings(world, p) for p in poses), WAYPOINT_SPACING, FRAME_RATE,
+    scene = Scene(world, trajectory_sightings(world, poses), WAYPOINT_SPACING, FRAME_RATE,
                   image_size, CAMERA_HEIGHT, CAMERA_FOV)
     write_scene(traj_dir / "scene.json", scene,
                 {"dataset": dataset_name(kind), "trajectory": traj_dir.name,

@@ -60,8 +60,8 @@ class Planner:
         rows, cols = np.indices(self.shape)
         self.centres = self.origin + (np.stack([cols, rows], -1) + 0.5) * resolution  # (R, C, 2)
         flat = self.centres.reshape(-1, 2)
-        self.clearance = np.concatenate(
-            [world.clearance(chunk) for chunk in np.array_split(flat, max(1, len(flat) // 4096))]
+        self.clearance = np.concatenate(  # in chunks whose distance arrays stay in the CPU cache
+            [world.clearance(chunk) for chunk in np.array_split(flat, max(1, len(flat) // 1024))]
         ).reshape(self.shape)
         # Only the free space connected to the world's start counts: not the outside of a building.
         labels, _ = ndimage.label(self.clearance > ROBOT_RADIUS + margin, structure=np.ones((3, 3)))

@@ -76,22 +76,34 @@ def world_from_dict(d: dict) -> World:
 
 def sightings(world: World, pose: np.ndarray, fov: float = CAMERA_FOV) -> tuple[Sighting, ...]:
     """Objects inside the field of view, within range and not hidden behind a wall, nearest first."""
+    return trajectory_sightings(world, np.asarray(pose, dtype=np.float64)[None], fov)[0]
+
+
+def trajectory_sightings(world: World, poses: np.ndarray,
+                         fov: float = CAMERA_FOV) -> tuple[tuple[Sighting, ...], ...]:
+    """`sightings` of each pose (N, 3): the same numbers, computed for all objects and poses at once."""
     walls = np.array([(*w.start, *w.end) for w in world.walls]).reshape(-1, 4)
-    seen = []
-    for o in world.objects:
-        offset = o.position - pose[:2]
-        centre_distance = float(np.linalg.norm(offset))
-        bearing = float(geometry.wrap_angle(np.arctan2(offset[1], offset[0]) - pose[2]))
-        half_width = np.arcsin(min(1.0, o.extent / max(centre_distance, 1e-6)))
-        distance = float(o.distance(pose[None, :2])[0])
-        if abs(bearing) - half_width > fov / 2 or distance > VISIBLE_RANGE:
-            continue
-        direction = offset / max(centre_distance, 1e-9)
-        blocked, _ = geometry.ray_segment_hits(pose[:2], direction[None], walls)
-        if blocked.size and blocked.min() < centre_distance - o.extent:
-            continue
-        seen.append(Sighting(o.id, round(bearing, 4), round(distance, 4)))
-    return tuple(sorted(seen, key=lambda s: (s.distance, s.id)))
+    if not world.objects:
+        return tuple(() for _ in poses)
+    centres = np.array([o.position for o in world.objects])
+    extents = np.array([o.extent for o in world.objects])
+    distances = np.stack([o.distance(poses[:, :2]) for o in world.objects], axis=1)  # (N, O)
+    offsets = centres - poses[:, None, :2]
+    centre_distances = np.linalg.norm(offsets, axis=-1)
+    bearings = geometry.wrap_angle(np.arctan2(offsets[..., 1], offsets[..., 0]) - poses[:, 2:])
+    half_widths = np.arcsin(np.minimum(1.0, extents / np.maximum(centre_distances, 1e-6)))
+    candidates = ~((np.abs(bearings) - half_widths > fov / 2) | (distances > VISIBLE_RANGE))
+    directions = offsets / np.maximum(centre_distances, 1e-9)[..., None]
+    frames = []
+    for i, pose in enumerate(poses):
+        seen = np.nonzero(candidates[i])[0]
+        if len(walls) and len(seen):  # a wall nearer than the object's footprint hides it
+            blocked, _ = geometry.ray_segment_hits(pose[:2], directions[i, seen], walls)
+            seen = seen[blocked.min(axis=1) >= centre_distances[i, seen] - extents[seen]]
+        frame = [Sighting(world.objects[j].id, round(float(bearings[i, j]), 4),
+                          round(float(distances[i, j]), 4)) for j in seen]
+        frames.append(tuple(sorted(frame, key=lambda s: (s.distance, s.id))))
+    return tuple(frames)
 
 
 def scene_to_dict(scene: Scene, extra: dict | None = None) -> dict:
@@ -102,7 +114,9 @@ def scene_to_dict(scene: Scene, extra: dict | None = None) -> dict:
         "camera": {"height": scene.camera_height, "fov": round(scene.fov, 6)},
         **(extra or {}),
         "world": world_to_dict(scene.world),
-        "frames": [{"visible": [dataclasses.asdict(s) for s in frame]} for frame in scene.frames],
+        # dataclasses.asdict's fields, without its deep copies (thousands of sightings a trajectory).
+        "frames": [{"visible": [{"id": s.id, "bearing": s.bearing, "distance": s.distance} for s in frame]}
+                   for frame in scene.frames],
     }
 
 

@@ -168,27 +168,57 @@ class World:
             "owners": np.array(seg_owner + circle_owner + box_owner, dtype=object),
         }
 
+    @functools.cached_property
+    def _planar(self) -> dict[str, np.ndarray]:
+        """Per-primitive terms of the distance functions, one row per axis (see `_distance_groups`).
+
+        A circle is a segment of length zero (its distance is then exactly the one to its centre)
+        less its radius: segments and circles are one group, with radius 0 for the segments.
+        """
+        prim = self._primitives
+        circles, boxes = prim["circles"], prim["boxes"]
+        segs = np.concatenate([prim["segments"], np.tile(circles[:, :2], 2)])
+        ab = segs[:, 2:] - segs[:, :2]
+        return {
+            "seg_a": segs[:, :2].T.copy(), "seg_ab": ab.T.copy(),
+            "seg_denom": np.maximum((ab * ab).sum(-1), 1e-12),
+            "seg_r": np.concatenate([np.zeros(len(prim["segments"])), circles[:, 2]]),
+            "box_c": boxes[:, :2].T.copy(), "box_cos": np.cos(boxes[:, 2]), "box_sin": np.sin(boxes[:, 2]),
+            "box_h": boxes[:, 3:].T.copy(),
+        }
+
+    def _distance_groups(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (N, S + C), (N, B) from points (N, 2) to the segments and circles, and boxes.
+
+        Exactly geometry.distance_to_segments / _circles / _boxes, but per axis (numpy is slow on
+        operands with a length-2 last axis), with the per-primitive terms precomputed and circles
+        folded into the segments: fewer numpy calls for the explorer's many small collision checks.
+        """
+        q = self._planar
+        px, py = np.atleast_2d(np.asarray(points, dtype=np.float64)).T[:, :, None]
+        (ax, ay), (abx, aby) = q["seg_a"], q["seg_ab"]
+        t = np.clip(((px - ax) * abx + (py - ay) * aby) / q["seg_denom"], 0.0, 1.0)
+        dx, dy = px - (ax + t * abx), py - (ay + t * aby)
+        segments = np.maximum(np.sqrt(dx * dx + dy * dy) - q["seg_r"], 0.0)  # np.linalg.norm's arithmetic
+        dx, dy, c, s = px - q["box_c"][0], py - q["box_c"][1], q["box_cos"], q["box_sin"]
+        local_x = np.abs(dx * c + dy * s) - q["box_h"][0]
+        local_y = np.abs(-dx * s + dy * c) - q["box_h"][1]
+        boxes = np.hypot(np.maximum(local_x, 0.0), np.maximum(local_y, 0.0))
+        return segments, boxes
+
     def element_distances(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distances (N, E) from points (N, 2) to every wall and object, and the owners (E,)."""
-        prim = self._primitives
-        points = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        d = np.concatenate(
-            [
-                geometry.distance_to_segments(points, prim["segments"]),
-                geometry.distance_to_circles(points, prim["circles"]),
-                geometry.distance_to_boxes(points, prim["boxes"]),
-            ],
-            axis=1,
-        )
-        return d, prim["owners"]
+        return np.concatenate(self._distance_groups(points), axis=1), self._primitives["owners"]
 
     def clearance(self, points: np.ndarray, ignore: Iterable[str] = ()) -> np.ndarray:
         """Distance (N,) from each point to the nearest wall or object not in `ignore`."""
-        d, owners = self.element_distances(points)
         ignore = set(ignore)
         if ignore:
+            d, owners = self.element_distances(points)
             d = d[:, [o not in ignore for o in owners]]
-        return d.min(axis=1) if d.shape[1] else np.full(len(d), np.inf)
+            return d.min(axis=1) if d.shape[1] else np.full(len(d), np.inf)
+        nearest = [d.min(axis=1) for d in self._distance_groups(points) if d.shape[1]]
+        return np.minimum.reduce(nearest) if nearest else np.full(len(np.atleast_2d(points)), np.inf)
 
     def collisions(self, points: np.ndarray, radius: float = ROBOT_RADIUS) -> list[str | None]:
         """Per point (N, 2), the id of an element a robot disc there would touch, or None."""

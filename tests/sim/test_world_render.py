@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from cast_jax.sim.constants import WORLD_KINDS
+from cast_jax.sim.explore import explore
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.render import Renderer
 from cast_jax.sim.world import COLOURS
@@ -58,3 +59,83 @@ def test_renderer_validates_arguments(room):
         Renderer(room, image_size=2)
     with pytest.raises(ValueError, match="fov"):
         Renderer(room, fov=3.2)
+
+
+def _painted(renderer: Renderer, pose: np.ndarray) -> np.ndarray:
+    """The renderer's image by the plain method it must match bit for bit: float spans painted far to near."""
+    from cast_jax.sim import geometry, render
+
+    n, kind, world = renderer.size, renderer.world.kind, renderer.world
+    segs = [(*w.start, *w.end) for w in world.walls]
+    seg_style = [(*render.MATERIALS[w.material][0], 0.0, w.height, render.MATERIALS[w.material][1])
+                 for w in world.walls]
+    for o in world.objects:
+        if o.shape == "box":
+            for edge in geometry.box_edges(np.array([o.x, o.y, o.yaw, *o.size])):
+                segs.append(tuple(edge))
+                seg_style.append((*COLOURS[o.colour], 0.0, o.height, 0.0))
+    segs, circles = np.array(segs).reshape(-1, 4), renderer._circles
+    seg_len = np.linalg.norm(segs[:, 2:] - segs[:, :2], axis=1)
+    style = renderer._style
+    edges = segs[:, 2:] - segs[:, :2]
+    seg_normals = edges[:, ::-1] * [1.0, -1.0] / np.maximum(seg_len[:, None], 1e-9)
+    rows, focal = np.arange(n) + 0.5, renderer.focal
+    lateral = (n / 2 - rows) / focal
+    angles = np.arctan(lateral)
+    below = rows > n / 2
+    image = np.empty((n, n, 3))
+    t = (rows[~below] / (n / 2))[:, None, None]
+    top = np.array(render._CEILING[kind] or (110, 160, 225), dtype=np.float64)
+    fog = np.array(render._FOG[kind], dtype=np.float64)
+    image[~below] = top * (1 - t) * 0.9 + fog * t
+    ray_yaw = pose[2] + angles
+    dirs = np.stack([np.cos(ray_yaw), np.sin(ray_yaw)], axis=-1)
+    light, dark, tile = render._FLOOR[kind]
+    fwd = (renderer.camera_height * focal / (rows[below] - n / 2))[:, None]
+    local = np.stack([np.broadcast_to(fwd, (len(fwd), n)), fwd * lateral], -1)
+    ground = geometry.to_world_frame(local, pose)
+    checker = (np.floor(ground[..., 0] / tile) + np.floor(ground[..., 1] / tile)) % 2
+    floor = np.where(checker[..., None] > 0, np.array(dark, float), np.array(light, float))
+    f = 1.0 - np.exp(-fwd / render._FOG_DISTANCE[kind])
+    image[below] = floor * (1 - f[..., None]) + fog * f[..., None]
+    seg_t, seg_u = geometry.ray_segment_hits(pose[:2], dirs, segs)
+    dist = np.concatenate([seg_t, geometry.ray_circle_hits(pose[:2], dirs, circles)], axis=1)
+    order = np.argsort(dist, axis=1)[:, :4]
+    cols = np.arange(n)
+    for k in range(order.shape[1] - 1, -1, -1):
+        idx = order[:, k]
+        d = dist[cols, idx]
+        hit = np.isfinite(d)
+        on_seg, on_circle = hit & (idx < len(segs)), hit & (idx >= len(segs))
+        normal = np.zeros((n, 2))
+        normal[on_seg] = seg_normals[idx[on_seg]]
+        radial = pose[:2] + d[on_circle, None] * dirs[on_circle] - circles[idx[on_circle] - len(segs), :2]
+        normal[on_circle] = radial / np.linalg.norm(radial, axis=1, keepdims=True)
+        shade = 0.5 + 0.5 * np.abs((normal * dirs).sum(-1))
+        along = np.zeros(n)
+        along[on_seg] = seg_u[cols[on_seg], idx[on_seg]] * seg_len[idx[on_seg]]
+        patterned = on_seg & (style[idx, 5] > 0)
+        stripe = np.zeros(n, dtype=bool)
+        stripe[patterned] = (along[patterned] / style[idx[patterned], 5]) % 1.0 < 0.12
+        shade = np.where(stripe, shade * 0.7, shade)
+        depth = np.where(hit, d, 1.0) * np.cos(angles)
+        span_top = n / 2 - focal * (style[idx, 4] - renderer.camera_height) / depth
+        span_bottom = n / 2 - focal * (style[idx, 3] - renderer.camera_height) / depth
+        mask = hit[None, :] & (rows[:, None] >= span_top) & (rows[:, None] < span_bottom)
+        f = (1.0 - np.exp(-np.where(hit, d, 0.0) / render._FOG_DISTANCE[kind]))[:, None]
+        colour = style[idx, :3] * shade[:, None] * (1 - f) + fog * f
+        image = np.where(mask[..., None], colour[None], image)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("kind", WORLD_KINDS)
+def test_render_matches_painting_spans_exactly(kind, room):
+    # The kitchen's flush objects tie with walls: argsort's order of ties must be kept.
+    for world in (generate_world(kind, 2), room):
+        poses = explore(world, np.random.default_rng(2))[::9]
+        for size in (32, 65):
+            renderer = Renderer(world, size)
+            for pose in poses:
+                np.testing.assert_array_equal(renderer.render(pose), _painted(renderer, pose))
+            np.testing.assert_array_equal(renderer.render_many(poses, batch=3),
+                                          np.stack([renderer.render(p) for p in poses]))
