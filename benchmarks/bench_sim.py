@@ -11,6 +11,7 @@ docs/sim_frames.png (rendered frames from each world kind).
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -44,12 +45,12 @@ def render_throughput(frames: int, image_size: int, batched: bool = False) -> fl
     return total / elapsed
 
 
-def generation_throughput(trajectories: int, image_size: int) -> tuple[float, float]:
+def generation_throughput(trajectories: int, image_size: int, workers: int) -> tuple[float, float]:
     """Trajectories per minute and frames per trajectory of the full generator (JPEGs included)."""
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         dirs = generate(Path(tmp) / "data", trajectories, seed=0, image_size=image_size,
-                        progress=False)
+                        progress=False, workers=workers)
         elapsed = time.perf_counter() - start
         frames = np.mean([len(list(d.glob("*.jpg"))) for d in dirs])
     return trajectories / elapsed * 60.0, float(frames)
@@ -78,8 +79,10 @@ def main() -> None:
     print(f"render: {fps:.0f} frames/s ({fps * 60:.0f} frames/min) at {args.image_size}px")
     fps = render_throughput(args.frames, args.image_size, batched=True)
     print(f"render_many: {fps:.0f} frames/s ({fps * 60:.0f} frames/min) at {args.image_size}px, in batches")
-    per_min, frames = generation_throughput(args.trajectories, args.image_size)
+    per_min, frames = generation_throughput(args.trajectories, args.image_size, workers=1)
     print(f"generate: {per_min:.1f} trajectories/min ({frames:.0f} frames each on average)")
+    per_min, _ = generation_throughput(args.trajectories, args.image_size, workers=0)
+    print(f"generate, one process per CPU ({os.cpu_count()}): {per_min:.1f} trajectories/min")
     if args.pictures:
         out = Path(args.pictures) / "sim_frames.png"
         frames_picture(out, args.image_size)

@@ -61,7 +61,8 @@ def explore(root: Path, config: ml_collections.ConfigDict) -> Path:
     folder = root / GENERATED
 
     def build() -> None:
-        dirs = generate(folder / "data", config.demo.num_trajectories, config.seed, image_size=config.demo.image_size)
+        dirs = generate(folder / "data", config.demo.num_trajectories, config.seed, image_size=config.demo.image_size,
+                        workers=0)
         splits: dict[str, list[schema.Episode]] = {"train": [], "val": []}
         for i, traj in enumerate(map(GeneratedTrajectory.from_dir, dirs)):
             splits["val" if i % ATOMIC_VAL_EVERY == ATOMIC_VAL_EVERY - 1 else "train"].append(traj.episode(traj.id))

@@ -9,8 +9,11 @@ seeded world; the same arguments give byte-identical files.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import os
 import pickle
 import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -90,7 +93,7 @@ def write_trajectory(traj_dir: Path, kind: str, world_seed: int, image_size: int
 def generate(
     out_dir: str | Path, num_trajectories: int, seed: int, world: str | None = None,
     image_size: int = IMAGE_SIZE, min_frames: int = 40, max_frames: int = 120,
-    progress: bool = True,
+    progress: bool = True, workers: int = 1,
 ) -> list[Path]:
     """Write `num_trajectories` explored trajectories under `out_dir` and return their folders.
 
@@ -100,18 +103,33 @@ def generate(
         world: "office", "kitchen" or "park"; None cycles through all three.
         image_size: square image side in pixels.
         min_frames, max_frames: bounds of each trajectory's length in frames (4 Hz).
+        workers: processes writing trajectories side by side (0: one per CPU). The files do not depend on it:
+            each trajectory is seeded on its own.
     """
     check_arguments(num_trajectories, seed, image_size, min_frames, max_frames)
     if world is not None:
         check_world_kind(world)
+    if workers < 0:
+        raise ValueError(f"workers must be >= 0 (0: one per CPU), got {workers}")
     config = ExplorerConfig(min_frames=min_frames, max_frames=max_frames)
     out = make_fresh(out_dir)
-    dirs = []
-    for i in tqdm(range(num_trajectories), desc="generating trajectories", disable=not progress):
-        kind = world or WORLD_KINDS[i % len(WORLD_KINDS)]
-        traj_dir = out / dataset_name(kind) / f"s{seed}_{i:05d}"
-        write_trajectory(traj_dir, kind, trajectory_seed(seed, i), image_size, config)
-        dirs.append(traj_dir)
+    kinds = [world or WORLD_KINDS[i % len(WORLD_KINDS)] for i in range(num_trajectories)]
+    dirs = [out / dataset_name(kind) / f"s{seed}_{i:05d}" for i, kind in enumerate(kinds)]
+    jobs = [(d, kind, trajectory_seed(seed, i), image_size, config)
+            for i, (d, kind) in enumerate(zip(dirs, kinds, strict=True))]
+    workers = min(workers or os.cpu_count() or 1, num_trajectories)
+    bar = tqdm(total=num_trajectories, desc="generating trajectories", disable=not progress)
+    if workers <= 1:
+        for job in jobs:
+            write_trajectory(*job)
+            bar.update()
+    else:
+        # Spawned, not forked: the caller may have started JAX's or TensorFlow's threads.
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for done in as_completed([pool.submit(write_trajectory, *job) for job in jobs]):
+                done.result()
+                bar.update()
+    bar.close()
     return dirs
 
 
@@ -125,9 +143,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--image_size", type=int, default=IMAGE_SIZE)
     parser.add_argument("--min_frames", type=int, default=40)
     parser.add_argument("--max_frames", type=int, default=120)
+    parser.add_argument("--workers", type=int, default=0, help="processes (default 0: one per CPU)")
     args = parser.parse_args(argv)
     dirs = generate(args.out, args.num_trajectories, args.seed, args.world, args.image_size,
-                    args.min_frames, args.max_frames)
+                    args.min_frames, args.max_frames, workers=args.workers)
     print(f"wrote {len(dirs)} trajectories under {args.out}")
 
 

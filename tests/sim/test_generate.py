@@ -43,6 +43,11 @@ def test_same_seed_gives_identical_bytes(tmp_path, dataset):
         assert files == sorted(p.name for p in b.iterdir())
         for name in files:
             assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    parallel = generate(tmp_path / "parallel", 3, seed=5, image_size=32, min_frames=12, max_frames=20,
+                        progress=False, workers=2)
+    for a, b in zip(dataset, parallel, strict=True):  # processes side by side write the same files
+        assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+        assert all((a / p.name).read_bytes() == (b / p.name).read_bytes() for p in a.iterdir())
     other = generate(tmp_path / "other", 1, seed=6, image_size=32, min_frames=12, max_frames=20,
                      progress=False)
     assert (other[0] / "traj_data.pkl").read_bytes() != (dataset[0] / "traj_data.pkl").read_bytes()
@@ -61,7 +66,9 @@ def test_bad_arguments(tmp_path):
         generate(tmp_path / "a", 1, seed=0, world="moon", progress=False)
     with pytest.raises(ValueError, match="num_trajectories"):
         generate(tmp_path / "b", 0, seed=0, progress=False)
-    assert not (tmp_path / "a").exists()
+    with pytest.raises(ValueError, match="workers must be >= 0"):
+        generate(tmp_path / "c", 1, seed=0, progress=False, workers=-1)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()
 
 
 def test_cli_one_world(tmp_path, capsys):
