@@ -25,7 +25,7 @@ import numpy as np
 
 from cast_jax.atomic_commands import ATOMIC_COMMANDS
 from cast_jax.models import diffusion
-from cast_jax.models.efficientnet import SIZES, EfficientNet, EfficientNetConfig
+from cast_jax.models.efficientnet import SIZES, EfficientNet, EfficientNetConfig, same_padding
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -229,7 +229,11 @@ class ContextEncoder(nn.Module):
 
 
 def mish(x: jax.Array) -> jax.Array:
-    return x * jnp.tanh(jax.nn.softplus(x))
+    """x * tanh(softplus(x)) with one exp: tanh(log(1 + e)) = n / (n + 2), n = e (e + 2), e = exp(x), where
+    exp, log1p and tanh took XLA's CPU code twice as long (the UNet's elementwise ops, every denoising step)."""
+    e = jnp.exp(jnp.minimum(x, 20.0))  # tanh(softplus(x)) is 1 in float32 beyond 20
+    n = e * (e + 2.0)
+    return jnp.where(x < 20.0, x * n / (n + 2.0), x)
 
 
 def timestep_embedding(t: jax.Array, dim: int) -> jax.Array:
@@ -238,6 +242,54 @@ def timestep_embedding(t: jax.Array, dim: int) -> jax.Array:
     freqs = jnp.exp(-math.log(10_000.0) * jnp.arange(half) / max(half - 1, 1))
     angles = t.astype(jnp.float32)[:, None] * freqs[None]
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+def temporal_conv(x: jax.Array, kernel: jax.Array, stride: int = 1, transpose: bool = False) -> jax.Array:
+    """"SAME" 1-D convolution x [B, H, C_in], kernel [k, C_in, C_out] -> [B, H / stride (H * stride when
+    `transpose`), C_out]: `lax.conv_general_dilated` (`lax.conv_transpose` with transpose_kernel=False), equal
+    up to float rounding.
+
+    Computed as one matmul of x with every tap's weights side by side, [C_in, k * C_out], whose per-tap
+    outputs are then shifted into place and summed (one elementwise fusion): where the kernel is longer than
+    the chunk (kernel 5 over the UNet's 4- and 2-step levels) XLA swaps a convolution's operands, and its CPU
+    backend runs that up to an order of magnitude slower. Taps that read only padding are skipped (they add zeros).
+    """
+    k, h = kernel.shape[0], x.shape[1]
+    if transpose:  # a convolution over the input dilated by the stride, padded as lax.conv_transpose pads "SAME"
+        dilation, stride = stride, 1
+        pad_len = k + dilation - 2
+        low = k - 1 if dilation > k - 1 else math.ceil(pad_len / 2)
+        pad = (low, pad_len - low)
+        out = h * dilation
+    else:
+        dilation = 1
+        out, pad = same_padding(h, k, stride)
+    real = np.zeros(h + (h - 1) * (dilation - 1) + sum(pad), bool)
+    real[pad[0] : pad[0] + (h - 1) * dilation + 1 : dilation] = True
+    window = lambda i: slice(i, i + (out - 1) * stride + 1, stride)
+    taps = [i for i in range(k) if real[window(i)].any()]
+    first, last = taps[0], taps[-1]
+    per_tap = jnp.einsum("bhc,kcd->bhkd", x, kernel[first : last + 1])  # the dilation's zeros give zeros
+    per_tap = jax.lax.pad(per_tap, jnp.zeros((), x.dtype), ((0, 0, 0), (*pad, dilation - 1), (0, 0, 0), (0, 0, 0)))
+    return sum(per_tap[:, window(i), i - first] for i in range(first, last + 1))
+
+
+class TemporalConv(nn.Module):
+    """[B, H, C_in] -> [B, H', features], "SAME" padding: `temporal_conv` with the parameters (names, shapes,
+    initializers) of `nn.Conv(features, (k,), strides=stride)`, or of `nn.ConvTranspose(features, (k,),
+    strides=(stride,))` when `transpose`."""
+
+    features: int
+    kernel_size: int
+    stride: int = 1
+    transpose: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (self.kernel_size, x.shape[-1], self.features),
+                            jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return temporal_conv(x, kernel, self.stride, self.transpose) + bias
 
 
 class ConvBlock(nn.Module):
@@ -249,7 +301,7 @@ class ConvBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Conv(self.channels, (self.kernel,), padding="SAME")(x)
+        x = TemporalConv(self.channels, self.kernel, name="Conv_0")(x)
         return mish(nn.GroupNorm(num_groups=math.gcd(self.groups, self.channels))(x))
 
 
@@ -265,7 +317,7 @@ class ResidualBlock(nn.Module):
         h = ConvBlock(self.channels, self.kernel, self.groups)(x)
         scale, shift = jnp.split(nn.Dense(2 * self.channels)(mish(cond))[:, None], 2, axis=-1)
         h = ConvBlock(self.channels, self.kernel, self.groups)(h * (1 + scale) + shift)
-        skip = x if x.shape[-1] == self.channels else nn.Conv(self.channels, (1,))(x)
+        skip = x if x.shape[-1] == self.channels else TemporalConv(self.channels, 1, name="Conv_0")(x)
         return h + skip
 
 
@@ -285,14 +337,14 @@ class UNet1D(nn.Module):
             x = block(c)(block(c)(x, cond), cond)
             if i < len(self.dims) - 1:
                 skips.append(x)
-                x = nn.Conv(c, (3,), strides=2, padding="SAME", name=f"down{i}")(x)
+                x = TemporalConv(c, 3, stride=2, name=f"down{i}")(x)
         x = block(self.dims[-1])(block(self.dims[-1])(x, cond), cond)
         for i in reversed(range(len(self.dims) - 1)):
-            x = nn.ConvTranspose(self.dims[i], (4,), strides=(2,), padding="SAME", name=f"up{i}")(x)
+            x = TemporalConv(self.dims[i], 4, stride=2, transpose=True, name=f"up{i}")(x)
             x = jnp.concatenate([x, skips[i]], axis=-1)
             x = block(self.dims[i])(block(self.dims[i])(x, cond), cond)
         x = ConvBlock(self.dims[0], self.kernel, self.groups)(x)
-        return nn.Conv(out_dim, (1,), name="out")(x)
+        return TemporalConv(out_dim, 1, name="out")(x)
 
 
 class MLPResNet(nn.Module):

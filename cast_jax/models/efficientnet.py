@@ -7,7 +7,10 @@ tree is not meant to load the ImageNet checkpoints (those use BatchNorm).
 The depthwise convolution is computed as a sum of k x k shifted, strided slices, each scaled by its tap's
 per-channel weight (`DepthwiseConv`): the same function and parameters as `nn.Conv(feature_group_count=C)`,
 equal up to float rounding. XLA's CPU backend runs grouped convolutions, and above all their gradients,
-one to two orders of magnitude slower than these elementwise taps.
+one to two orders of magnitude slower than these elementwise taps. Likewise the 1 x 1 convolutions are
+matmuls over the channels (`PointwiseConv`, nn.Conv's parameters): XLA computes a 1 x 1 convolution's kernel
+gradient as a convolution whose window is the whole image, after transposing both activations: close to
+half of a training step's op time on a CPU.
 """
 
 from __future__ import annotations
@@ -140,6 +143,22 @@ class DepthwiseConv(nn.Module):
         return depthwise_conv(x, kernel[:, :, 0].astype(x.dtype), self.stride)
 
 
+class PointwiseConv(nn.Module):
+    """[..., C_in] -> [..., features]: a 1 x 1 convolution as a matmul over the channels, with the parameters of
+    `nn.Conv(features, (1, 1), use_bias=use_bias)` (kernel [1, 1, C_in, features], same initializers)."""
+
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (1, 1, x.shape[-1], self.features), jnp.float32)
+        y = x @ kernel[0, 0].astype(x.dtype)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32).astype(x.dtype)
+        return y
+
+
 def _norm(groups: int, channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(num_groups=math.gcd(groups, channels))
 
@@ -159,15 +178,15 @@ class MBConv(nn.Module):
         c_in = x.shape[-1]
         h = x
         if self.expand != 1:
-            h = nn.Conv(c_in * self.expand, (1, 1), use_bias=False, name="expand")(h)
+            h = PointwiseConv(c_in * self.expand, use_bias=False, name="expand")(h)
             h = nn.swish(_norm(self.groups, h.shape[-1])(h))
         c_mid = h.shape[-1]
         h = DepthwiseConv(self.kernel, self.stride, name="depthwise")(h)
         h = nn.swish(_norm(self.groups, c_mid)(h))
         squeeze = h.mean(axis=(1, 2), keepdims=True)
-        squeeze = nn.swish(nn.Conv(max(1, int(c_in * self.se_ratio)), (1, 1), name="se_reduce")(squeeze))
-        h = h * nn.sigmoid(nn.Conv(c_mid, (1, 1), name="se_expand")(squeeze))
-        h = nn.Conv(self.out_channels, (1, 1), use_bias=False, name="project")(h)
+        squeeze = nn.swish(PointwiseConv(max(1, int(c_in * self.se_ratio)), name="se_reduce")(squeeze))
+        h = h * nn.sigmoid(PointwiseConv(c_mid, name="se_expand")(squeeze))
+        h = PointwiseConv(self.out_channels, use_bias=False, name="project")(h)
         h = _norm(self.groups, self.out_channels)(h)
         return x + h if self.stride == 1 and c_in == self.out_channels else h
 
@@ -186,6 +205,6 @@ class EfficientNet(nn.Module):
             for r in range(cfg.repeats(repeats)):
                 x = MBConv(cfg.channels(channels), expand, kernel, stride if r == 0 else 1, cfg.groups, cfg.se_ratio,
                            name=f"stage{s}_block{r}")(x)
-        x = nn.Conv(cfg.channels(cfg.head_channels), (1, 1), use_bias=False, name="head")(x)
+        x = PointwiseConv(cfg.channels(cfg.head_channels), use_bias=False, name="head")(x)
         x = nn.swish(_norm(cfg.groups, x.shape[-1])(x))
         return jnp.mean(x, axis=(1, 2))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cast_jax.models import atomic, diffusion
-from cast_jax.models.efficientnet import DepthwiseConv, EfficientNet, EfficientNetConfig
+from cast_jax.models.efficientnet import DepthwiseConv, EfficientNet, EfficientNetConfig, PointwiseConv
 
 from .conftest import tiny_model_config
 
@@ -56,6 +56,44 @@ def test_depthwise_conv_is_the_grouped_convolution(shape, kernel, stride):
     got = jax.jit(jax.grad(loss(taps), argnums=(0, 1)))(params, x)
     want = jax.grad(loss(grouped), argnums=(0, 1))(params, x)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), got, want)
+
+
+@pytest.mark.parametrize("use_bias", [False, True])
+def test_pointwise_conv_is_the_1x1_convolution(use_bias):
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.key(0), (2, 5, 4, 6))
+    ours, theirs = PointwiseConv(7, use_bias), nn.Conv(7, (1, 1), use_bias=use_bias)
+    params = ours.init(jax.random.key(1), x)["params"]
+    jax.tree.map(np.testing.assert_array_equal, params, theirs.init(jax.random.key(1), x)["params"])
+    params = jax.tree.map(lambda p: p + 0.1, params)
+    np.testing.assert_allclose(ours.apply({"params": params}, x), theirs.apply({"params": params}, x),
+                               rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("length, kernel, stride, transpose", [(8, 5, 1, False), (4, 5, 1, False), (2, 5, 1, False),
+                                                              (1, 5, 1, False), (8, 1, 1, False), (8, 3, 2, False),
+                                                              (7, 3, 2, False), (4, 4, 2, True), (1, 4, 2, True),
+                                                              (5, 3, 3, True)])
+def test_temporal_conv_is_the_convolution(length, kernel, stride, transpose):
+    # The UNet's matmul convolution is nn.Conv / nn.ConvTranspose ("SAME"): the same parameters from the same key,
+    # the same outputs and gradients up to float rounding.
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.key(0), (3, length, 6))
+    ours = atomic.TemporalConv(5, kernel, stride, transpose)
+    theirs = (nn.ConvTranspose(5, (kernel,), strides=(stride,), padding="SAME") if transpose
+              else nn.Conv(5, (kernel,), strides=stride, padding="SAME"))
+    params = ours.init(jax.random.key(1), x)["params"]
+    jax.tree.map(np.testing.assert_array_equal, params, theirs.init(jax.random.key(1), x)["params"])
+    params = jax.tree.map(lambda p: p + 0.1, params)  # a nonzero bias
+    want = theirs.apply({"params": params}, x)
+    np.testing.assert_allclose(ours.apply({"params": params}, x), want, rtol=1e-5, atol=1e-5)
+    target = jax.random.normal(jax.random.key(2), want.shape)
+    loss = lambda module: lambda p, x: jnp.sum((module.apply({"params": p}, x) - target) ** 2)
+    got = jax.jit(jax.grad(loss(ours), argnums=(0, 1)))(params, x)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), got,
+                 jax.grad(loss(theirs), argnums=(0, 1))(params, x))
 
 
 @pytest.mark.parametrize("overrides", [{}, {"denoiser": "mlp"}, {"command_encoder": "text"}])
