@@ -51,7 +51,7 @@ def run_one(args: argparse.Namespace, threads: int) -> dict:
     start, cpu_start = time.perf_counter(), _cpu_seconds()
     frames = 0
     for _ in range(args.batches):
-        frames += len(next(pipeline)["image"])
+        frames += len(next(pipeline).image)
     seconds, cpu = time.perf_counter() - start, _cpu_seconds() - cpu_start
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # ru_maxrss is KiB on Linux
     # CPU time per frame (all threads) does not depend on what else runs on the machine; on a quiet
