@@ -32,6 +32,9 @@ class Sighting:
     distance: float  # metres from the camera to the object's footprint
 
 
+_SIGHTING_FIELDS = tuple(f.name for f in dataclasses.fields(Sighting))
+
+
 @dataclasses.dataclass(frozen=True)
 class Scene:
     world: World
@@ -114,8 +117,8 @@ def scene_to_dict(scene: Scene, extra: dict | None = None) -> dict:
         "camera": {"height": scene.camera_height, "fov": round(scene.fov, 6)},
         **(extra or {}),
         "world": world_to_dict(scene.world),
-        # dataclasses.asdict's fields, without its deep copies (thousands of sightings a trajectory).
-        "frames": [{"visible": [{"id": s.id, "bearing": s.bearing, "distance": s.distance} for s in frame]}
+        # dataclasses.asdict's dicts, without its deep copies (thousands of sightings a trajectory).
+        "frames": [{"visible": [{f: getattr(s, f) for f in _SIGHTING_FIELDS} for s in frame]}
                    for frame in scene.frames],
     }
 
