@@ -202,11 +202,18 @@ def task_seed(seed: int, name: str) -> int:
 
 
 def build_benchmark_task(name: str, seed: int = 0) -> BenchmarkTask:
-    """Instantiate a task: its world for `seed`, instruction, success rule and step budget."""
+    """Instantiate a task: its world for evaluation seed `seed`, instruction, success rule and step budget."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
+    return build_task_in_world(name, task_seed(seed, name))
+
+
+def build_task_in_world(name: str, world_seed: int) -> BenchmarkTask:
+    """The task `name` in the world of `world_seed` (the benchmark's worlds are `task_seed`'s; other seeds give
+    worlds of the same kind for training data, e.g. `cast_jax.sim.demonstrations`)."""
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
     template = TASKS[name]
-    world_seed = task_seed(seed, name)
     world = generate_world(template.kind, world_seed)
     rng = np.random.default_rng(world_seed)
     instruction, rule = template.build(world, rng)
