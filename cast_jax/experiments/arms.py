@@ -45,6 +45,9 @@ class Arm:
     # baselines: a cast_jax.sim.policies.BUILTIN_POLICIES name, or "hierarchical" (the manipulation experiment's:
     # a cast_jax.tabletop.policies.BUILTIN_POLICIES name)
     baseline: str = ""
+    # True: trains on the privileged planner's demonstrations of the benchmark's tasks (cast_jax.sim.demonstrations)
+    # instead of an augmentation's dataset
+    demonstrations: bool = False
 
     @property
     def trained(self) -> bool:
@@ -59,13 +62,16 @@ ARMS: dict[str, Arm] = {a.name: a for a in (
     Arm("cast_no_atomic", "CAST without the atomic-command episodes", NO_ATOMIC,
         information_note="includes the atomic episodes this arm leaves out"),
     Arm("cast_planner_actions", "CAST with counterfactual actions from the privileged planner", CAST, PLANNER),
+    Arm("planner_demos", "the same VLA trained on the planner's demonstrations of the benchmark's own tasks (what "
+        "this model and compute can reach with perfect, matched data)", HINDSIGHT, demonstrations=True,
+        information=""),
     Arm("oracle", "privileged planner (upper bound)", baseline="oracle"),
     Arm("forward", "drives straight ahead", baseline="forward"),
     Arm("random", "random arcs", baseline="random"),
     Arm("hierarchical", "atomic policy + privileged command chooser", baseline="hierarchical"),
 )}
 DEFAULT = ("standard", "cast", "oracle", "forward", "random", "hierarchical")
-ABLATIONS = ("cast_acc60_70", "cast_no_atomic", "cast_planner_actions")
+ABLATIONS = ("cast_acc60_70", "cast_no_atomic", "cast_planner_actions", "planner_demos")
 
 
 def parse_arms(text: str, registry: Mapping[str, Arm] | None = None, default: Sequence[str] = DEFAULT,
@@ -94,7 +100,7 @@ def augmentations(arms: Iterable[str]) -> list[Augmentation]:
     found: list[Augmentation] = []
     for name in arms:
         arm = ARMS[name]
-        if arm.trained and arm.augmentation not in found:
+        if arm.trained and not arm.demonstrations and arm.augmentation not in found:
             found.append(arm.augmentation)
     return found
 

@@ -30,6 +30,7 @@ class Scale:
     trials: int = 5  # start states per task (per seed)
     tasks: tuple[str, ...] | None = None  # benchmark task selectors; None = all 27
     augment_variant: str = "demo"  # configs/augment.py variant
+    demo_worlds: int = 40  # worlds per task of the planner_demos arm's data (cast_jax.sim.demonstrations)
 
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -45,10 +46,10 @@ SCALES: dict[str, Scale] = {
                        ("eval.num_batches", 1), ("save_interval", 10),
                        ("log_interval", 5), ("optimizer.warmup_steps", 2), ("data.shuffle_buffer", 64),
                        ("model.vision.image_size", 28)),
-        trials=1, tasks=("office/chair", "office/door_on_right", "kitchen/windows")),
+        trials=1, tasks=("office/chair", "office/door_on_right", "kitchen/windows"), demo_worlds=2),
     "demo": Scale("demo", num_trajectories=60, image_size=64, atomic_steps=800, nav_variant="demo", trials=2),
     "sim": Scale("sim", num_trajectories=300, image_size=64, atomic_steps=1500, nav_variant="sim", trials=5,
-                 augment_variant="sim"),
+                 augment_variant="sim", demo_worlds=100),
 }
 
 

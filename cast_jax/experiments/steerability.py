@@ -7,7 +7,8 @@ Per seed s (under DIR/seed{s}):
   1. the scripted explorer drives the scale's trajectories (generated/, as in cast_jax.demo);
   2. the atomic policy (configs/atomic.py demo variant) trains on them (atomic/);
   3. cast_jax.augment labels them with the oracle VLM (augmented/; the noisy-VLM and planner-action ablations
-     get their own folders);
+     get their own folders); the planner_demos arm's data is the privileged planner driving the benchmark's own
+     tasks in other worlds instead (planner_demos/, cast_jax.sim.demonstrations);
   4. every trained arm trains the scale's nav config on its dataset (DIR/seed{s}/{arm}, an ordinary trainer
      workdir: same model, steps, batch and seed for all arms);
   5. every arm, baselines included, runs the closed-loop benchmark (DIR/seed{s}/{arm}/eval/results.json).
@@ -37,6 +38,7 @@ from cast_jax.experiments import report, runs, scales
 
 FORMAT = "cast_jax.experiments.steerability/1"
 GROUNDING = "grounding.json"  # beside a trained arm's eval/results.json
+DEMONSTRATIONS = "planner_demos"  # the planner_demos arm's data folder under DIR/seed{s}
 _log = runs.logger("steerability")
 
 
@@ -75,13 +77,21 @@ def augment_config(scale: scales.Scale, augmentation: arms_lib.Augmentation, roo
     return c
 
 
-def arm_config(scale: scales.Scale, arm: arms_lib.Arm, workdir: Path, data_dir: Path, corpus: Path, seed: int,
-               cache_dir: Path) -> ml_collections.ConfigDict:
-    from cast_jax import demo
+@dataclasses.dataclass(frozen=True)
+class ArmData:
+    """A trained arm's dataset: TFDS data_dir, dataset name, tokenizer corpus, and its stage's record."""
 
+    data_dir: Path
+    name: str
+    corpus: Path
+    record: dict[str, Any]
+
+
+def arm_config(scale: scales.Scale, arm: arms_lib.Arm, workdir: Path, data: ArmData, seed: int,
+               cache_dir: Path) -> ml_collections.ConfigDict:
     c = scales.nav_config(scale)
     c.workdir, c.seed, c.cache_dir = str(workdir), seed, str(cache_dir)
-    c.data.data_dir, c.data.datasets, c.tokenizer.train_corpus = str(data_dir), demo.DATASET, str(corpus)
+    c.data.data_dir, c.data.datasets, c.tokenizer.train_corpus = str(data.data_dir), data.name, str(data.corpus)
     c.data.branch_weights = ml_collections.ConfigDict(dict(arm.branch_weights))
     c.lock()
     return c
@@ -117,7 +127,7 @@ def run_seed(args: dict[str, Any], seed: int, started: float) -> SeedResults:
                                    f"atomic policy, {atomic.num_steps} steps in {atomic.workdir}") is None:
         return SeedResults(finished=False)
 
-    datasets: dict[str, tuple[Path, Path, dict[str, Any]]] = {}
+    datasets: dict[str, ArmData] = {}
     for aug in arms_lib.augmentations(a.name for a in trained):
         config = augment_config(scale, aug, root, src, atomic.workdir, seed)
         corpus = root / f"instructions_{aug.folder}.txt"
@@ -135,15 +145,26 @@ def run_seed(args: dict[str, Any], seed: int, started: float) -> SeedResults:
                     "label_accuracy": summary["label_accuracy"]}
 
         record = stages.run(f"augment_{aug.folder}", augment, f"augment ({aug.name}) into {config.out}")
-        datasets[aug.name] = (Path(config.out) / "tfds", corpus, record)
+        datasets[aug.name] = ArmData(Path(config.out) / "tfds", demo.DATASET, corpus, record)
+    if any(a.demonstrations for a in trained):
+        from cast_jax.sim import demonstrations
+
+        folder = root / DEMONSTRATIONS
+        record = stages.run("demonstrations", lambda: {"episodes": demonstrations.write(
+            folder, scale.demo_worlds, seed=seed, image_size=scale.image_size, tasks=scale.tasks,
+            progress=sys.stderr.isatty())},
+            f"planner demonstrations, {scale.demo_worlds} worlds per task, into {folder}")
+        datasets[DEMONSTRATIONS] = ArmData(folder / "tfds", demonstrations.DATASET, folder / demonstrations.CORPUS,
+                                           record)
 
     results = SeedResults()
     for arm in chosen:
         workdir, config = root / arm.name, None
         if arm.trained:
-            data_dir, corpus, record = datasets[arm.augmentation.name]
-            results.information[arm.name] = record.get("information", {}).get(arm.information)
-            config = arm_config(scale, arm, workdir, data_dir, corpus, seed, cache)
+            data = datasets[DEMONSTRATIONS if arm.demonstrations else arm.augmentation.name]
+            if not arm.demonstrations:  # the demonstrations have no decision points to bound
+                results.information[arm.name] = data.record.get("information", {}).get(arm.information)
+            config = arm_config(scale, arm, workdir, data, seed, cache)
         found, diagnostics = runs.run_arm(
             stages, arm.name, workdir, config,
             lambda scratch, arm=arm, workdir=workdir: run_evaluation_of(arm, workdir, atomic.workdir, scratch, scale,
@@ -232,7 +253,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         settings, {a.name: evaluations[a.name] for a in chosen},
         descriptions={a.name: a.description for a in chosen}, information=information,
         information_source={a.name: a.information + (f" ({a.information_note})" if a.information_note else "")
-                            for a in chosen if a.trained},
+                            for a in chosen if a.trained and not a.demonstrations},
         diagnostics=diagnostics, stages=stage_seconds, wall_seconds=round(time.perf_counter() - started, 1))
     report.write(results, out)
     d = results["difference"]

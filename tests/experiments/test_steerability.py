@@ -27,7 +27,7 @@ def test_arms_parse_in_a_fixed_order():
     assert set(arms.parse_arms("all")) == {*arms.DEFAULT, *arms.ABLATIONS} == set(arms.ARMS)
     # Each augmentation runs once, however many arms read it.
     assert [a.name for a in arms.augmentations(arms.parse_arms("all"))] == [
-        "oracle", "noisy_oracle_60_70", "planner_actions"]
+        "oracle", "noisy_oracle_60_70", "planner_actions"]  # planner_demos reads no augmentation
 
 
 def test_every_scale_defines_a_nav_config_the_trainer_accepts():
@@ -56,13 +56,16 @@ def test_the_tiny_experiment_end_to_end_then_resumed(tmp_path: Path, capsys: pyt
         assert 0 <= arm["diagnostics"]["0"]["grounding/accuracy"] <= 1  # the probe, beside eval/results.json
         assert json.loads((out / "seed0" / name / "eval" / "grounding.json").read_text())["probes"] > 0
         assert (out / "seed0" / name / "metrics.jsonl").is_file()  # an ordinary trainer workdir
+    demos = results["arms"]["planner_demos"]  # trained on the planner's demonstrations, probed like the others
+    assert demos["information_bound_bits"] is None and demos["diagnostics"]["0"]["val/steer/all"] >= 0
+    assert (out / "seed0" / "planner_demos" / "tfds" / "sim_demos").is_dir()
     assert results["arms"]["hierarchical"]["diagnostics"] == {} == results["arms"]["forward"]["diagnostics"]
     text = (out / "results.md").read_text()
     assert "| **cast - standard** |" in text and "## Offline diagnostics" in text
     assert (out / "results.png").stat().st_size > 0
     stages = set(results["stages"]["0"])
     assert {"explore", "atomic", "augment_augmented", "augment_augmented_acc60_70", "augment_augmented_planner",
-            "train_cast", "eval_hierarchical"} <= stages
+            "demonstrations", "train_cast", "train_planner_demos", "eval_hierarchical"} <= stages
     capsys.readouterr()
 
     assert cli.run(steerability.main, argv) == 0  # resumes: every stage is found done
