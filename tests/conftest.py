@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import shutil
 import tempfile
@@ -36,6 +37,10 @@ def pytest_configure(config: pytest.Config) -> None:
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    # A worker's heap grows to ~10M objects (traced and compiled programs, TensorFlow's graphs), and with the
+    # default thresholds every full collection walks all of it: 160 s of a 422 s atomic training test went to 22
+    # of them. Collecting less often leaves the same garbage, collected later (that test: 422 s -> 312 s).
+    gc.set_threshold(50_000, 20, 10)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
