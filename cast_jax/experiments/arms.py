@@ -39,7 +39,8 @@ class Arm:
     description: str
     branch_weights: dict[str, float] | None = None  # None: a baseline, not trained
     augmentation: Augmentation = ORACLE
-    # The augmentation report's information-bound entry that describes this arm's training data, and a note.
+    # The augmentation report's information-bound entry that describes this arm's training data ("" for none), and
+    # a note.
     information: str = "after"
     information_note: str = ""
     # baselines: a cast_jax.sim.policies.BUILTIN_POLICIES name, or "hierarchical" (the manipulation experiment's:

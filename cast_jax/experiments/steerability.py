@@ -162,7 +162,7 @@ def run_seed(args: dict[str, Any], seed: int, started: float) -> SeedResults:
         workdir, config = root / arm.name, None
         if arm.trained:
             data = datasets[DEMONSTRATIONS if arm.demonstrations else arm.augmentation.name]
-            if not arm.demonstrations:  # the demonstrations have no decision points to bound
+            if arm.information:  # the planner's demonstrations have no information bound
                 results.information[arm.name] = data.record.get("information", {}).get(arm.information)
             config = arm_config(scale, arm, workdir, data, seed, cache)
         found, diagnostics = runs.run_arm(
@@ -253,7 +253,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         settings, {a.name: evaluations[a.name] for a in chosen},
         descriptions={a.name: a.description for a in chosen}, information=information,
         information_source={a.name: a.information + (f" ({a.information_note})" if a.information_note else "")
-                            for a in chosen if a.trained and not a.demonstrations},
+                            for a in chosen if a.trained and a.information},
         diagnostics=diagnostics, stages=stage_seconds, wall_seconds=round(time.perf_counter() - started, 1))
     report.write(results, out)
     d = results["difference"]

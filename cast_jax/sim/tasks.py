@@ -203,8 +203,6 @@ def task_seed(seed: int, name: str) -> int:
 
 def build_benchmark_task(name: str, seed: int = 0) -> BenchmarkTask:
     """Instantiate a task: its world for evaluation seed `seed`, instruction, success rule and step budget."""
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
     return build_task_in_world(name, task_seed(seed, name))
 
 
