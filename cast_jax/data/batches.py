@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cast_jax.tokenizers import vocab
@@ -199,3 +200,35 @@ def make_model_inputs(
     if branch_id is not None:
         out["branch_id"] = np.asarray(branch_id, np.int32)
     return VLABatch(**out)
+
+
+def with_prompts_of(batch: VLABatch, source: jax.Array) -> VLABatch:
+    """Example i's image and suffix after example source[i]'s prompt: a training batch with swapped instructions
+    (the input-dependence probe of cast_jax.tasks.vla). Pure jax, usable under jit.
+
+    Each row's prefix (BOS, prompt, newline) is replaced by `source`'s; its suffix moves to start right after the
+    new prefix, which always fits: prefixes are at most max_prefix_len and L = max_prefix_len + max_suffix_len.
+
+    Args:
+      batch: a training batch (tokens, input_mask, mask_ar, loss_mask [B, L]).
+      source: int [B], the example whose prompt row i gets.
+    """
+    prefix = batch.input_mask & ~batch.mask_ar  # [B, L], left-packed
+    length = prefix.sum(axis=1)  # [B]
+    new_length = length[source]
+    p = jnp.arange(batch.tokens.shape[1])[None, :]  # [1, L]
+    in_prefix = p < new_length[:, None]
+    k = p - new_length[:, None] + length[:, None]  # where row i's own suffix token for position p sits
+    inside = k < batch.tokens.shape[1]
+    k = jnp.clip(k, 0, batch.tokens.shape[1] - 1)
+
+    def shifted(x):
+        return jnp.where(inside, jnp.take_along_axis(x, k, axis=1), jnp.zeros_like(x))
+
+    return dataclasses.replace(
+        batch,
+        tokens=jnp.where(in_prefix, batch.tokens[source], shifted(batch.tokens)),
+        input_mask=jnp.where(in_prefix, True, shifted(batch.input_mask)),
+        mask_ar=jnp.where(in_prefix, False, shifted(batch.mask_ar)),
+        loss_mask=jnp.where(in_prefix, False, shifted(batch.loss_mask)),
+    )

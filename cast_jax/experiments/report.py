@@ -20,9 +20,9 @@ CATEGORIES = ("object", "referential", "continuous")
 GROUPS = (*CATEGORIES, "overall")
 DIFFERENCE = ("cast", "standard")  # the paper's comparison: CounterfactualVLA - Standard VLA
 # The trainer's validation metrics the diagnostics table shows, when an arm's run logged them (cast_jax.tasks.vla).
-DIAGNOSTICS = ("val/loss", "val/decoded_action_l1", "val/steer/all", "val/steer/branch/hindsight",
-               "val/steer/branch/counterfactual", "val/steer/branch/atomic", "grounding/accuracy",
-               "grounding/same_side")
+DIAGNOSTICS = ("val/loss", "val/decoded_action_l1", "val/uses/image", "val/uses/instruction", "val/steer/all",
+               "val/steer/branch/hindsight", "val/steer/branch/counterfactual", "val/steer/branch/atomic",
+               "grounding/accuracy", "grounding/same_side")
 
 TITLE = "Steerability experiment: CounterfactualVLA (CAST) vs Standard VLA"
 FORMAT = "cast_jax.experiments.steerability/1"
@@ -159,7 +159,9 @@ def markdown(results: Mapping[str, Any]) -> str:
         shown = [k for k in DIAGNOSTICS if any(k in m for r in diagnosed.values() for m in r["diagnostics"].values())]
         lines += ["", "## Offline diagnostics", "",
                   "The trainer's last validation metrics, mean over seeds: token loss, the greedily decoded chunk's L1 "
-                  "error (waypoint units) and the steerability probe `steer/*`: the mean absolute change of the "
+                  "error (waypoint units), the input-dependence probe `uses/*`: how much the token loss rises (nats "
+                  "per token) when every example gets another example's image or instruction (0 = that input is "
+                  "ignored), the steerability probe `steer/*`: the mean absolute change of the "
                   "decoded (normalized) chunk when every example gets another example's instruction, per branch "
                   "(0 = the instruction is ignored); and the grounding probe (cast_jax.sim.grounding): the share of "
                   "chunks that head for the named one of a coloured pair in view (chance 0.5), and of poses where "

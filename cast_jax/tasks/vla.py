@@ -4,7 +4,9 @@ Loss: next-token cross-entropy on the suffix (H * D action tokens + EOS), with t
 run only at those positions. Metrics: token accuracy, teacher-forced decoded-action L1 (normalized and in
 metres). Evaluation decodes greedily (constrained to action tokens, as the policy does) and probes
 steerability: how much the decoded chunk changes when the batch's instructions are permuted, per branch
-and per dataset.
+and per dataset. It also measures how much the model uses its inputs (`uses/image`, `uses/instruction`):
+the rise of the teacher-forced loss, in nats per target token, when each example gets another example's
+image or instruction. A model that reads neither scores ~0 on both, however low its loss.
 
 Config fields used (see configs/nav.py): model.*, actions.*, tokenizer.*, max_prefix_len, data.*,
 init_from, cache_dir, batch_size, eval.batch_size, seed.
@@ -25,7 +27,7 @@ import optax
 from etils import epath
 
 from cast_jax import fs
-from cast_jax.data.batches import TokenizerSpec, VLABatch
+from cast_jax.data.batches import TokenizerSpec, VLABatch, with_prompts_of
 from cast_jax.data.normalization import ActionNormalization, maps_from_json, maps_to_json
 from cast_jax.data.schema import BRANCH_NAMES
 from cast_jax.errors import ConfigError
@@ -242,6 +244,16 @@ class VLATask:
         delta = jnp.nan_to_num(jnp.abs(a - b), nan=0.0).mean(axis=(1, 2))  # [B] normalized units
         weight = changed.astype(jnp.float32)
         out["steer/all"] = ((delta * weight).sum(), weight.sum())
+        # Input dependence: each example with the next one's image, and with the next one's prompt.
+        order = jnp.roll(jnp.arange(batch.tokens.shape[0]), 1)
+        own = self._token_nll(params, batch)
+        other_image = dataclasses.replace(batch, image=batch.image[order],
+                                          image_mask=None if batch.image_mask is None else batch.image_mask[order])
+        image_differs = jnp.any(other_image.image != batch.image, axis=tuple(range(1, batch.image.ndim)))
+        image_weight = image_differs.astype(jnp.float32)
+        out["uses/image"] = (((self._token_nll(params, other_image) - own) * image_weight).sum(), image_weight.sum())
+        rise = self._token_nll(params, with_prompts_of(batch, order)) - own
+        out["uses/instruction"] = ((rise * weight).sum(), weight.sum())
         for i, name in enumerate(BRANCH_NAMES):
             w = weight * (batch.branch_id == i)
             out[f"steer/branch/{name}"] = ((delta * w).sum(), w.sum())
@@ -265,6 +277,12 @@ class VLATask:
         targets = jnp.take_along_axis(batch.tokens, positions + 1, axis=1)
         weights = jnp.take_along_axis(batch.loss_mask, positions + 1, axis=1).astype(jnp.float32)
         return logits, targets, weights
+
+    def _token_nll(self, params: Params, batch: VLABatch) -> jax.Array:
+        """Teacher-forced cross-entropy per example [B]: the mean over its target tokens."""
+        logits, targets, weights = self._suffix_logits(params, batch)
+        nll = optax.softmax_cross_entropy_with_integer_labels(logits, targets)
+        return (nll * weights).sum(axis=1) / jnp.maximum(weights.sum(axis=1), 1.0)
 
     def _action_errors(self, tokens: jax.Array, batch: VLABatch) -> dict[str, SumCount]:
         """Action tokens [B, H*D] vs batch.actions [B, H, D]: mean |error| of the normalized values, mean

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import tensorflow as tf
@@ -10,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cast_jax.data import statistics, trajectory
-from cast_jax.data.batches import PromptEncoder, TokenizerSpec, make_model_inputs
+from cast_jax.data.batches import PromptEncoder, TokenizerSpec, make_model_inputs, with_prompts_of
 from cast_jax.data.config import Normalization, TrajectoryConfig
 from cast_jax.tokenizers import BinActionTokenizer, VocabLayout
 
@@ -234,6 +236,22 @@ def test_serving_lays_out_only_the_prefix(encoder):
                               encoder=encoder)
     np.testing.assert_array_equal(out.tokens[0], train.tokens[0, :16] * train.input_mask[0, :16]
                                   * ~train.mask_ar[0, :16])
+
+
+@pytest.mark.parametrize("order", list(itertools.permutations(range(3))))
+def test_prompt_swap_equals_the_batch_built_with_swapped_instructions(encoder, order):
+    instructions = ["go", "move along the white wall on the right", "turn left"]  # prompts of different lengths
+    actions = np.random.default_rng(0).uniform(-1, 1, (3, 3, 2)).astype(np.float32)
+    action_mask = np.array([[True, True, True], [True, False, False], [True, True, True]])
+    images = np.arange(3, dtype=np.uint8)[:, None, None, None].repeat(8, 1).repeat(8, 2).repeat(3, 3)
+    batch = make_model_inputs(images, instructions, actions, encoder=encoder, action_mask=action_mask)
+    swapped = with_prompts_of(batch, np.array(order))
+    want = make_model_inputs(images, [instructions[j] for j in order], actions, encoder=encoder,
+                             action_mask=action_mask)
+    for field in ("tokens", "input_mask", "mask_ar", "loss_mask"):
+        np.testing.assert_array_equal(np.asarray(getattr(swapped, field)), getattr(want, field), err_msg=field)
+    np.testing.assert_array_equal(swapped.image, images)  # the image and the targets stay the example's own
+    np.testing.assert_array_equal(swapped.actions, actions)
 
 
 def test_model_inputs_reject_bad_shapes(encoder):

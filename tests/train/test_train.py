@@ -32,7 +32,8 @@ def test_metrics_file(reference_run):
         assert key in train_rows[-1], key
     val = [r for r in rows if "val/loss" in r]
     assert [r["step"] for r in val] == [15, 30]
-    for key in ("val/decoded_action_l1", "val/decoded_action_l1_m", "val/steer/all", "val/token_accuracy"):
+    for key in ("val/decoded_action_l1", "val/decoded_action_l1_m", "val/steer/all", "val/token_accuracy",
+                "val/uses/image", "val/uses/instruction"):
         assert np.isfinite(val[-1][key]), key
     assert any(k.startswith("val/steer/branch/") for k in val[-1])
     assert any(k.startswith("val/steer/dataset/") for k in val[-1])
