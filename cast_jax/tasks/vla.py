@@ -235,8 +235,8 @@ class VLATask:
         tokens = self._generate(params, prompt)
         out = {f"decoded_{k}": v for k, v in self._action_errors(tokens, batch).items()}
         # Steerability probe: every example gets the next example's instruction (a cyclic shift).
-        shifted = dataclasses.replace(prompt, tokens=jnp.roll(prompt.tokens, 1, axis=0),
-                                      input_mask=jnp.roll(prompt.input_mask, 1, axis=0))
+        order = jnp.roll(jnp.arange(batch.tokens.shape[0]), 1)
+        shifted = dataclasses.replace(prompt, tokens=prompt.tokens[order], input_mask=prompt.input_mask[order])
         changed = jnp.any((shifted.tokens != prompt.tokens) & (prompt.input_mask | shifted.input_mask), axis=1)
         other = self._generate(params, shifted)
         a, _ = self.action_tokenizer.decode(tokens)
@@ -244,8 +244,7 @@ class VLATask:
         delta = jnp.nan_to_num(jnp.abs(a - b), nan=0.0).mean(axis=(1, 2))  # [B] normalized units
         weight = changed.astype(jnp.float32)
         out["steer/all"] = ((delta * weight).sum(), weight.sum())
-        # Input dependence: each example with the next one's image, and with the next one's prompt.
-        order = jnp.roll(jnp.arange(batch.tokens.shape[0]), 1)
+        # Input dependence: each example with the same shift's image, and with its prompt (teacher-forced).
         own = self._token_nll(params, batch)
         other_image = dataclasses.replace(batch, image=batch.image[order],
                                           image_mask=None if batch.image_mask is None else batch.image_mask[order])
