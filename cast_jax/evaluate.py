@@ -1,7 +1,7 @@
 """Closed-loop steerability benchmark in the synthetic worlds.
 
     python -m cast_jax.evaluate --policy=NAME_OR_CHECKPOINT --out=DIR [--tasks=...] [--trials=K]
-        [--seed=S] [--decoding=argmax|median] [--step=N] [--grounding]
+        [--seed=S] [--decoding=argmax|median] [--step=N] [--grounding] [--pointing]
 
 NAME is a built-in policy (oracle, forward, random); a directory is a trained checkpoint, loaded
 with `cast_jax.policies.load`; ws://HOST:PORT is a policy served by `python -m cast_jax.serve` (the same
@@ -10,7 +10,9 @@ results as its workdir in-process; the token, if the server needs one, from $CAS
 the atomic policy of that atomic-policy run driven by a privileged command chooser
 (`cast_jax.policies.HierarchicalPolicy`). Writes DIR/results.json, DIR/results.md and
 DIR/maps/<task>.png and prints the success table; --grounding adds DIR/grounding.json, whether the policy heads
-for the object an instruction names or where the name alone points (`cast_jax.sim.grounding`).
+for the object an instruction names or where the name alone points (`cast_jax.sim.grounding`); --pointing adds
+DIR/pointing.json for a checkpoint trained with `cast_jax.sim.pointing_data` among its datasets, where its points at
+named objects land (`pointing_data.run_probe`, read with that dataset's action normalization).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 
 from cast_jax import cli
 from cast_jax.errors import InputError
-from cast_jax.sim import grounding, report
+from cast_jax.sim import grounding, pointing_data, report
 from cast_jax.sim.controller import ControllerConfig
 from cast_jax.sim.evaluation import run_evaluation
 from cast_jax.sim.policies import BUILTIN_POLICIES, ActFn
@@ -97,6 +99,24 @@ class ServedPolicy:
         return self.client.act(image, instruction, image_mask=image_mask)
 
 
+def pointing_policy(name_or_path: str, decoding: str | None = None, step: int | None = None) -> ActFn:
+    """The checkpoint's policy asked "point to ..." and decoded with its pointing dataset's normalization; a
+    UsageError when --policy is no checkpoint folder or did not train on that dataset."""
+    label = f"{pointing_data.DATASET}/hindsight"
+    path = Path(name_or_path)
+    if not path.is_dir():
+        raise cli.UsageError(f"--pointing needs a checkpoint folder trained with the {pointing_data.DATASET} dataset; "
+                             f"--policy={name_or_path} is none")
+    from cast_jax import policies  # deferred: loading a run imports the model stack
+
+    try:
+        loaded = policies.load(path, step, dataset=label, **({"decoding": decoding} if decoding else {}))
+    except ValueError as err:
+        raise cli.UsageError(f"--pointing: {err} (train with --config.data.datasets=...,{pointing_data.DATASET})") \
+            from None
+    return lambda image, instruction: loaded.act(image, instruction)
+
+
 def _hierarchical(workdir: str) -> ActFn:
     """The pi_a + planning baseline on the atomic-policy run in `workdir`."""
     usage = "--policy=hierarchical:ATOMIC_WORKDIR takes the workdir of an atomic-policy run (--config=atomic)"
@@ -133,7 +153,11 @@ def main(argv: list[str] | None = None) -> dict:
                         help="a checkpoint folder's checkpoint to evaluate (default: the latest)")
     parser.add_argument("--grounding", action="store_true",
                         help="also run the grounding probe (cast_jax.sim.grounding) into OUT/grounding.json")
+    parser.add_argument("--pointing", action="store_true",
+                        help="also run the pointing probe (cast_jax.sim.pointing_data) into OUT/pointing.json; for a "
+                             "checkpoint trained with the sim_pointing dataset")
     args = parser.parse_args(argv)
+    pointer = pointing_policy(args.policy, args.decoding, args.step) if args.pointing else None
     policy = resolve_policy(args.policy, args.decoding, args.step)
     results = run_evaluation(
         policy, args.out, tasks=args.tasks.split(",") if args.tasks else None,
@@ -150,6 +174,15 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"grounding probe: {found['accuracy']:.0%} of {found['probes']} chunks head nearer the named object "
               f"of a pair (chance 50%); both names right at {found['both_correct']:.0%} of poses, both to the "
               f"same side at {found['same_side']:.0%}")
+    if pointer is not None:
+        found = pointing_data.run_probe(pointer, seed=args.seed)
+        (Path(args.out) / "pointing.json").write_text(json.dumps(found, indent=2) + "\n")
+        results["pointing"] = found
+        a = found["all"]
+        print(f"pointing probe: {a['queries']} questions, median error {a['median_error_m']:.2f} m, lateral "
+              f"correlation {a['lateral_correlation']:.2f}; the named object nearest the point in "
+              f"{found.get('several_objects', a)['named_nearest']:.0%} of frames with several "
+              f"(chance {found.get('several_objects', a)['chance']:.0%})")
     print(f"results written to {args.out}")
     return results
 

@@ -81,6 +81,9 @@ def paligemma_fields(c: ml_collections.ConfigDict, *, num_bins: int, horizon: in
     c.actions.high = 1.0
     c.actions.order = "step_major"  # or "reverse_step_major" (cast_jax.tokenizers.action.ORDERS)
     c.actions.decoding = "argmax"  # or "median": how evaluation and the policy pick each bin (decode.RULES)
+    # > 0: an action token's training target is a Gaussian of this many bins' standard deviation around its bin
+    # instead of a one-hot (cast_jax.tasks.token_loss): neighbouring bins share what they learn.
+    c.actions.bin_smoothing = 0.0
 
     c.tokenizer = ml_collections.ConfigDict()
     c.tokenizer.path = ""  # the Gemma sentencepiece model (paligemma_tokenizer.model)

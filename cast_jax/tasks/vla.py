@@ -36,6 +36,7 @@ from cast_jax.models.paligemma import init_params as init_paligemma
 from cast_jax.policies import vla as vla_policy
 from cast_jax.tasks import synthetic
 from cast_jax.tasks.base import DataStream, Metrics, Params, SumCount
+from cast_jax.tasks.token_loss import token_cross_entropy
 from cast_jax.tokenizers import BinActionTokenizer, TextTokenizer, VocabLayout
 from cast_jax.tokenizers.training import cached_sentencepiece
 
@@ -221,7 +222,8 @@ class VLATask:
     def loss(self, params: Params, batch: VLABatch, rng: jax.Array) -> tuple[jax.Array, Metrics]:
         del rng  # no dropout
         logits, targets, weights = self._suffix_logits(params, batch)
-        nll = optax.softmax_cross_entropy_with_integer_labels(logits, targets)
+        a = self.action_tokenizer
+        nll = token_cross_entropy(logits, targets, a.first_token_id, a.num_bins, self.config.actions.bin_smoothing)
         total = jnp.maximum(weights.sum(), 1.0)
         loss = (nll * weights).sum() / total
         predicted = jnp.argmax(logits, axis=-1)
