@@ -11,8 +11,8 @@ the atomic policy of that atomic-policy run driven by a privileged command choos
 (`cast_jax.policies.HierarchicalPolicy`). Writes DIR/results.json, DIR/results.md and
 DIR/maps/<task>.png and prints the success table; --grounding adds DIR/grounding.json, whether the policy heads
 for the object an instruction names or where the name alone points (`cast_jax.sim.grounding`); --pointing adds
-DIR/pointing.json for a checkpoint trained with `cast_jax.sim.pointing_data` among its datasets, where its points at
-named objects land (`pointing_data.run_probe`, read with that dataset's action normalization).
+DIR/pointing.json for a checkpoint trained with `cast_jax.sim.pointing_data` among its datasets, where it points
+when asked for a named object (`pointing_data.run_probe`, read with that dataset's action normalization).
 """
 
 from __future__ import annotations
@@ -179,10 +179,11 @@ def main(argv: list[str] | None = None) -> dict:
         (Path(args.out) / "pointing.json").write_text(json.dumps(found, indent=2) + "\n")
         results["pointing"] = found
         a = found["all"]
-        print(f"pointing probe: {a['queries']} questions, median error {a['median_error_m']:.2f} m, lateral "
-              f"correlation {a['lateral_correlation']:.2f}; the named object nearest the point in "
-              f"{found.get('several_objects', a)['named_nearest']:.0%} of frames with several "
-              f"(chance {found.get('several_objects', a)['chance']:.0%})")
+        several = found.get("several_objects", a)
+        print(f"pointing probe: {a['queries']} questions, median bearing error {a['median_bearing_error_deg']:.0f} "
+              f"degrees (correlation {a['bearing_correlation']:.2f}), median distance error "
+              f"{a['median_distance_error_m']:.1f} m; the named object nearest the pointed bearing in "
+              f"{several['named_nearest']:.0%} of questions among several (chance {several['chance']:.0%})")
     print(f"results written to {args.out}")
     return results
 

@@ -7,20 +7,20 @@ writes the RLDS dataset ``DIR/tfds/sim_pointing/1.0.0`` (CAST schema, hindsight 
 From random collision-free poses in worlds of every kind (seeded apart from the benchmark's and every other
 generator's), each object that is seen (`scene.sightings`: in range, not behind a wall), whose centre is inside the
 field of view and that one phrase names (`World.reference`: "the pillar", "the red chair") becomes one single-frame
-episode: the prompt "point to <phrase>" and, as the frame's only future pose, the object's centre. Its one target
-step is thus where the object is, (forward, left) in the robot frame in waypoint-spacing units; the chunk's other
-steps are masked. Every image carries every seen object's answer and only the words pick one.
+episode: the prompt "point to <phrase>" and a target chunk that says where the object's centre is as the camera
+sees it: its bearing as the first step (a unit vector toward it), its distance as the second, the other steps 0
+(`pointing_episode`). Every image carries every seen object's answer and only the words pick one.
 
 This is the navigation counterpart of the pointing and detection tasks PaliGemma is pretrained on, which a VLA
 trained from scratch in the synthetic world never sees: a target that can only be met by finding the named object
-in the image (its first step, with no earlier action tokens to continue). Mixed into a VLA's training data as
+in the image (its first tokens, with no earlier action tokens to continue). Mixed into a VLA's training data as
 another dataset (`--config.data.datasets=sim_demos,sim_pointing`, both under one `data_dir`; it is normalized
 with its own statistics), it asks the shared model to read the image by the instruction's words.
 
 `run_probe` asks a trained policy the same questions on the validation worlds (`python -m cast_jax.evaluate
---policy=WORKDIR ... --pointing`): how far its point lands from the named object, how well its lateral offsets
-follow the objects', and, where several objects are asked for in one frame, how often the named one is the
-nearest to its point (chance is one over their number).
+--policy=WORKDIR ... --pointing`): how far its bearing and distance are from the named object's, and, where several
+objects are asked for in one frame, how often the named one is the nearest in bearing (chance is one over their
+number).
 """
 
 from __future__ import annotations
@@ -94,12 +94,22 @@ def pointed_objects(world: World, pose: np.ndarray, max_distance: float) -> list
 
 def pointing_episode(episode_id: str, image: bytes, pose: np.ndarray, phrase: str,
                      point: np.ndarray) -> schema.Episode:
-    """One encoded frame at pose (x, y, yaw) asked to point at `phrase`, whose future poses are ACTION_HORIZON
-    copies of `point` (x, y)."""
+    """One encoded frame at pose (x, y, yaw) asked to point at `phrase`, whose object stands at `point` (x, y).
+
+    The target chunk says where it is as the camera sees it: step 0 is the unit vector (cos b, sin b) metres toward
+    it (b its bearing, left positive: the image column of a pinhole camera is tan b, so its lateral token follows
+    the column), step 1 is (distance, 0) metres, the other steps 0. Its future poses are the ones that make these
+    the input pipeline's per-step targets (`cast_jax.data.trajectory.navigation_targets`: the deltas between
+    successive poses in the frame's heading), at the frame's own heading.
+    """
+    offset = np.asarray(point, np.float64) - pose[:2]
+    heading = np.array([np.cos(pose[2]), np.sin(pose[2])])
+    first = pose[:2] + offset / np.linalg.norm(offset)  # 1 m toward the object, in the world frame
+    second = first + heading * np.linalg.norm(offset)  # then the distance, along the heading
+    future = np.vstack([first, np.tile(second, (ACTION_HORIZON - 1, 1))])
     return schema.hindsight_episode(episode_id, DATASET, [image], pose[None, :2], pose[None, 2],
                                     [PROMPT.format(phrase=phrase)], WAYPOINT_SPACING,
-                                    future_positions=np.tile(np.asarray(point, np.float64), (ACTION_HORIZON, 1)),
-                                    future_yaws=np.full(ACTION_HORIZON, pose[2]))
+                                    future_positions=future, future_yaws=np.full(ACTION_HORIZON, pose[2]))
 
 
 def world_episodes(index: int, seed: int, image_size: int, poses: int, max_distance: float) -> list[schema.Episode]:
@@ -141,23 +151,25 @@ def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, pos
 
 
 def _tally(rows: np.ndarray) -> dict[str, float]:
-    """rows [N, 7]: named nearest, error (m), objects in the frame, lateral offset predicted and true, forward
-    offset predicted and true (m)."""
+    """rows [N, 6]: named nearest, objects in the frame, bearing predicted and true (radians), distance predicted
+    and true (m)."""
     corr = lambda a, b: float(np.corrcoef(a, b)[0, 1]) if len(a) > 1 and np.std(a) > 0 and np.std(b) > 0 else 0.0
     return {"queries": len(rows), "named_nearest": round(float(rows[:, 0].mean()), 4),
-            "chance": round(float(np.mean(1 / rows[:, 2])), 4),
-            "median_error_m": round(float(np.median(rows[:, 1])), 3),
-            "lateral_correlation": round(corr(rows[:, 3], rows[:, 4]), 4),
-            "forward_correlation": round(corr(rows[:, 5], rows[:, 6]), 4)}
+            "chance": round(float(np.mean(1 / rows[:, 1])), 4),
+            "median_bearing_error_deg": round(float(np.degrees(np.median(np.abs(rows[:, 2] - rows[:, 3])))), 2),
+            "bearing_correlation": round(corr(rows[:, 2], rows[:, 3]), 4),
+            "median_distance_error_m": round(float(np.median(np.abs(rows[:, 4] - rows[:, 5]))), 3),
+            "distance_correlation": round(corr(rows[:, 4], rows[:, 5]), 4)}
 
 
 @dataclasses.dataclass(frozen=True)
 class Question:
-    """One pointing question of the probe: a frame, the prompt, and every pointed-at object's true offset."""
+    """One pointing question of the probe: a frame, the prompt, and every pointed-at object's bearing and distance."""
 
     image: np.ndarray  # uint8 [S, S, 3]
     prompt: str
-    offsets: np.ndarray  # [K, 2] (forward, left) metres of the frame's pointed-at objects
+    bearings: np.ndarray  # [K] radians, left positive, of the frame's pointed-at objects
+    distances: np.ndarray  # [K] metres to their centres
     named: int  # which of them the prompt names
 
 
@@ -174,31 +186,38 @@ def probe_questions(worlds: int = 300, seed: int = 0, image_size: int = 64, pose
                 continue
             image = renderer.render(pose)
             offsets = np.array([geometry.to_robot_frame(obj.position, pose) for obj, _ in targets])
+            bearings, distances = np.arctan2(offsets[:, 1], offsets[:, 0]), np.linalg.norm(offsets, axis=1)
             for k, (_, phrase) in enumerate(targets):
-                yield Question(image, PROMPT.format(phrase=phrase), offsets, k)
+                yield Question(image, PROMPT.format(phrase=phrase), bearings, distances, k)
+
+
+def read_point(chunk: np.ndarray) -> tuple[float, float]:
+    """A pointing chunk [H, 2] (waypoint-spacing units, as `pointing_episode` writes it) -> (bearing radians,
+    distance metres)."""
+    chunk = np.asarray(chunk, np.float64)
+    return float(np.arctan2(chunk[0, 1], chunk[0, 0])), float(chunk[1, 0] * WAYPOINT_SPACING)
 
 
 def run_probe(policy: ActFn, worlds: int = 300, seed: int = 0, image_size: int = 64, poses: int = 32,
               max_distance: float = 8.0) -> dict:
-    """Asks `policy` (image, "point to <phrase>") -> chunk [H, 2] every `probe_questions` question, the chunk's
-    first step read as the point.
+    """Asks `policy` (image, "point to <phrase>") -> chunk [H, 2] every `probe_questions` question and reads the
+    chunk as a bearing and a distance (`read_point`).
 
-    Returns {"all", "one_object", "several_objects"}: each {"queries", "named_nearest" (the named object is the
-    pointed-at object nearest the point; 1 where it is the only one), "chance", "median_error_m",
-    "lateral_correlation", "forward_correlation" (of the point's robot-frame offsets with the object's)}.
+    Returns {"all", "one_object", "several_objects"}: each {"queries", "named_nearest" (the named object's bearing
+    is the nearest to the pointed one among the frame's pointed-at objects; 1 where it is the only one), "chance",
+    "median_bearing_error_deg", "bearing_correlation", "median_distance_error_m", "distance_correlation"}.
     """
     rows = []
     for q in probe_questions(worlds, seed, image_size, poses, max_distance):
-        point = np.asarray(policy(q.image, q.prompt), np.float64)[0] * WAYPOINT_SPACING
-        errors = np.linalg.norm(q.offsets - point, axis=1)
-        truth = q.offsets[q.named]
-        rows.append([errors.argmin() == q.named, errors[q.named], len(q.offsets), point[1], truth[1], point[0],
-                     truth[0]])
+        bearing, distance = read_point(policy(q.image, q.prompt))
+        nearest = int(np.argmin(np.abs(q.bearings - bearing)))
+        rows.append([nearest == q.named, len(q.bearings), bearing, q.bearings[q.named], distance,
+                     q.distances[q.named]])
     if not rows:
         raise ValueError(f"no object to point at in the validation worlds of the first {worlds}")
     table = np.array(rows, np.float64)
     out = {"all": _tally(table)}
-    for name, keep in (("one_object", table[:, 2] == 1), ("several_objects", table[:, 2] > 1)):
+    for name, keep in (("one_object", table[:, 1] == 1), ("several_objects", table[:, 1] > 1)):
         if keep.any():
             out[name] = _tally(table[keep])
     return out

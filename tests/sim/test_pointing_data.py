@@ -36,10 +36,13 @@ def test_each_episode_points_at_one_seen_uniquely_named_object():
         assert obj.id in {s.id for s in sightings(world, pose)}  # in range and not behind a wall
         assert abs(grounding.bearing(pose, obj.position)) <= CAMERA_FOV / 2 - pointing_data.MARGIN
         assert np.linalg.norm(obj.position - pose[:2]) <= 8.0
-        targets = _targets(episode)
-        np.testing.assert_allclose(targets[0] * WAYPOINT_SPACING, geometry.to_robot_frame(obj.position, pose),
-                                   atol=1e-9)  # the first step is where the object is
-        np.testing.assert_allclose(targets[1:], 0.0, atol=1e-9)
+        targets, offset = _targets(episode), geometry.to_robot_frame(obj.position, pose)
+        bearing, distance = pointing_data.read_point(targets)
+        np.testing.assert_allclose(bearing, np.arctan2(offset[1], offset[0]), atol=1e-9)  # where the camera sees it
+        np.testing.assert_allclose(distance, np.linalg.norm(offset), atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(targets[0]) * WAYPOINT_SPACING, 1.0, atol=1e-9)  # a unit vector
+        np.testing.assert_allclose(targets[1, 1], 0.0, atol=1e-9)
+        np.testing.assert_allclose(targets[2:], 0.0, atol=1e-9)
 
 
 def test_frames_with_several_objects_ask_for_each_of_them_on_the_same_image():
@@ -55,7 +58,7 @@ def test_max_distance_bounds_what_is_asked_for():
     near = pointing_data.world_episodes(2, seed=0, image_size=16, poses=16, max_distance=2.0)
     far = pointing_data.world_episodes(2, seed=0, image_size=16, poses=16, max_distance=8.0)
     assert len(near) < len(far)
-    assert all(np.linalg.norm(_targets(e)[0]) * WAYPOINT_SPACING <= 2.0 for e in near)
+    assert all(pointing_data.read_point(_targets(e))[1] <= 2.0 for e in near)
 
 
 def test_the_command_line_writes_a_dataset_and_corpus_the_pipeline_reads(tmp_path, capsys):
@@ -83,21 +86,25 @@ def test_bad_arguments_and_a_used_folder_are_refused_before_writing(tmp_path):
 
 def test_the_probe_scores_a_pointer_that_knows_the_answers_perfectly_and_a_blind_one_at_chance():
     questions = list(pointing_data.probe_questions(worlds=21, image_size=16, poses=8))
-    answers = {(q.image.tobytes(), q.prompt): q.offsets[q.named] / WAYPOINT_SPACING for q in questions}
-    assert len(answers) == len(questions) and any(len(q.offsets) > 1 for q in questions)
+    answers = {(q.image.tobytes(), q.prompt): (q.bearings[q.named], q.distances[q.named]) for q in questions}
+    assert len(answers) == len(questions) and any(len(q.bearings) > 1 for q in questions)
 
     def knows(image: np.ndarray, instruction: str) -> np.ndarray:
-        return np.vstack([answers[image.tobytes(), instruction], np.zeros((ACTION_HORIZON - 1, 2))])
+        bearing, distance = answers[image.tobytes(), instruction]
+        chunk = np.zeros((ACTION_HORIZON, 2))
+        chunk[0], chunk[1, 0] = [np.cos(bearing), np.sin(bearing)], distance / WAYPOINT_SPACING
+        return chunk
 
     perfect = pointing_data.run_probe(knows, worlds=21, image_size=16, poses=8)
     assert perfect["all"]["queries"] == len(questions)
-    assert perfect["all"]["named_nearest"] == 1.0 and perfect["all"]["median_error_m"] == 0.0
-    assert perfect["all"]["lateral_correlation"] == perfect["all"]["forward_correlation"] == 1.0
+    assert perfect["all"]["named_nearest"] == 1.0 and perfect["all"]["median_bearing_error_deg"] == 0.0
+    assert perfect["all"]["bearing_correlation"] == perfect["all"]["distance_correlation"] == 1.0
+    assert perfect["all"]["median_distance_error_m"] == 0.0
     several = perfect["several_objects"]
     assert several["chance"] < 1.0 and perfect["one_object"]["chance"] == 1.0
     blind = pointing_data.run_probe(lambda image, instruction: np.tile([10.0, 0.0], (ACTION_HORIZON, 1)), worlds=21,
                                     image_size=16, poses=8)
-    assert blind["all"]["lateral_correlation"] == 0.0 and blind["all"]["median_error_m"] > 0.5
+    assert blind["all"]["bearing_correlation"] == 0.0 and blind["all"]["median_bearing_error_deg"] > 5
     assert blind["several_objects"]["named_nearest"] < 0.75
 
 
@@ -121,8 +128,8 @@ def test_a_vla_trained_with_the_pointing_data_is_probed_by_the_benchmark_cli(tmp
                              "--trials=1", "--image_size=28", "--pointing"])
     written = json.loads((tmp_path / "eval" / "pointing.json").read_text())
     assert written == results["pointing"] and written["all"]["queries"] > 0
-    assert set(written["all"]) == {"queries", "named_nearest", "chance", "median_error_m", "lateral_correlation",
-                                   "forward_correlation"}
+    assert set(written["all"]) == {"queries", "named_nearest", "chance", "median_bearing_error_deg",
+                                   "bearing_correlation", "median_distance_error_m", "distance_correlation"}
     assert "pointing probe:" in capsys.readouterr().out
     with pytest.raises(cli.UsageError, match="--pointing needs a checkpoint folder trained with the sim_pointing"):
         evaluate.main(["--policy=forward", f"--out={tmp_path / 'x'}", "--pointing"])
