@@ -457,6 +457,12 @@ def atomic_episode(source: Episode, *, start: int, end: int, command: str, episo
     )
 
 
+def write_instruction_corpus(path: str | Path, splits: Mapping[str, Sequence[Episode]]) -> None:
+    """`path`: every episode's first instruction, unique and sorted, one per line (a tokenizer corpus)."""
+    texts = sorted({ep.instructions[0] for episodes in splits.values() for ep in episodes})
+    Path(path).write_text("\n".join(texts) + "\n")
+
+
 def write_episodes(
     data_dir: str | Path,
     name: str,

@@ -107,8 +107,7 @@ def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, sta
     with staged(out, label) as scratch:
         schema.write_episodes(scratch / "tfds", DATASET, splits,
                               description="The privileged planner driving the steerability benchmark's tasks.")
-        texts = sorted({ep.instructions[0] for episodes in splits.values() for ep in episodes})
-        (scratch / CORPUS).write_text("\n".join(texts) + "\n")
+        schema.write_instruction_corpus(scratch / CORPUS, splits)
     return {split: len(episodes) for split, episodes in splits.items()}
 
 

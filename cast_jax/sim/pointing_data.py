@@ -38,8 +38,8 @@ from cast_jax import cli
 from cast_jax.data import schema
 from cast_jax.errors import InputError
 from cast_jax.outputs import check_fresh, staged
-from cast_jax.sim import geometry
 from cast_jax.sim.constants import ACTION_HORIZON, CAMERA_FOV, ROBOT_RADIUS, WAYPOINT_SPACING, WORLD_KINDS
+from cast_jax.sim.grounding import bearing
 from cast_jax.sim.layouts import generate_world
 from cast_jax.sim.policies import ActFn
 from cast_jax.sim.render import Renderer
@@ -83,11 +83,9 @@ def pointed_objects(world: World, pose: np.ndarray, max_distance: float) -> list
     for s in sightings(world, pose):
         obj = world.object(s.id)
         phrase = world.reference(obj)
-        offset = obj.position - pose[:2]
-        centre_bearing = np.angle(np.exp(1j * (np.arctan2(offset[1], offset[0]) - pose[2])))
-        if phrase is None or abs(centre_bearing) > CAMERA_FOV / 2 - MARGIN:
+        if phrase is None or abs(bearing(pose, obj.position)) > CAMERA_FOV / 2 - MARGIN:
             continue
-        if np.linalg.norm(offset) <= max_distance:
+        if np.linalg.norm(obj.position - pose[:2]) <= max_distance:
             out.append((obj, phrase))
     return out
 
@@ -145,8 +143,7 @@ def write(out: str | Path, worlds: int, seed: int = 0, image_size: int = 64, pos
     with staged(out, label) as scratch:
         schema.write_episodes(scratch / "tfds", DATASET, splits,
                               description="Single frames asked to point at one seen object by its name.")
-        texts = sorted({ep.instructions[0] for episodes in splits.values() for ep in episodes})
-        (scratch / CORPUS).write_text("\n".join(texts) + "\n")
+        schema.write_instruction_corpus(scratch / CORPUS, splits)
     return {split: len(eps) for split, eps in splits.items()}
 
 
@@ -185,8 +182,8 @@ def probe_questions(worlds: int = 300, seed: int = 0, image_size: int = 64, pose
             if not targets:
                 continue
             image = renderer.render(pose)
-            offsets = np.array([geometry.to_robot_frame(obj.position, pose) for obj, _ in targets])
-            bearings, distances = np.arctan2(offsets[:, 1], offsets[:, 0]), np.linalg.norm(offsets, axis=1)
+            bearings = np.array([bearing(pose, obj.position) for obj, _ in targets])
+            distances = np.array([np.linalg.norm(obj.position - pose[:2]) for obj, _ in targets])
             for k, (_, phrase) in enumerate(targets):
                 yield Question(image, PROMPT.format(phrase=phrase), bearings, distances, k)
 
@@ -209,9 +206,9 @@ def run_probe(policy: ActFn, worlds: int = 300, seed: int = 0, image_size: int =
     """
     rows = []
     for q in probe_questions(worlds, seed, image_size, poses, max_distance):
-        bearing, distance = read_point(policy(q.image, q.prompt))
-        nearest = int(np.argmin(np.abs(q.bearings - bearing)))
-        rows.append([nearest == q.named, len(q.bearings), bearing, q.bearings[q.named], distance,
+        pointed, distance = read_point(policy(q.image, q.prompt))
+        nearest = int(np.argmin(np.abs(q.bearings - pointed)))
+        rows.append([nearest == q.named, len(q.bearings), pointed, q.bearings[q.named], distance,
                      q.distances[q.named]])
     if not rows:
         raise ValueError(f"no object to point at in the validation worlds of the first {worlds}")
