@@ -9,6 +9,9 @@ distance.
 The spans are not painted pixel by pixel: colours are computed once per column and hit, each column
 is rasterised as runs of palette entries, and frames can be drawn in batches (`render_many`). The
 images are bit-identical to painting the spans back to front in floats (tests/sim pin this).
+
+`render_surfaces` also says what each pixel shows (the sky or ceiling, the floor, which wall, which object): the
+dense labels a from-scratch vision encoder can be pretrained on (`cast_jax.sim.scene_labels`).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 
 from cast_jax.sim import geometry
 from cast_jax.sim.constants import CAMERA_FOV, CAMERA_HEIGHT, IMAGE_SIZE
-from cast_jax.sim.world import COLOURS, MATERIALS, World
+from cast_jax.sim.world import COLOURS, MATERIALS, SceneObject, Wall, World
 
 _FLOOR = {  # two tile tones and the tile size in metres
     "office": ((176, 172, 164), (158, 154, 148), 0.6),
@@ -28,6 +31,7 @@ _CEILING = {"office": (210, 210, 205), "kitchen": (220, 215, 205), "park": None}
 _FOG = {"office": (200, 200, 198), "kitchen": (205, 200, 190), "park": (190, 210, 230)}
 _FOG_DISTANCE = {"office": 30.0, "kitchen": 30.0, "park": 45.0}
 _LAYERS = 4  # hits drawn per column
+SKY, FLOOR = -2, -1  # surface ids of the background; walls and objects are indices into `Renderer.surfaces`
 
 
 class Renderer:
@@ -52,33 +56,45 @@ class Renderer:
         self._build_primitives()
         self._build_background()
 
+    @property
+    def surfaces(self) -> tuple[Wall | SceneObject, ...]:
+        """What a non-negative surface id of `render_surfaces` names: the world's walls, then its objects."""
+        return (*self.world.walls, *self.world.objects)
+
     def _build_primitives(self) -> None:
         segs, seg_style = [], []  # style: r, g, b, z0, z1, pattern period
-        for w in self.world.walls:
+        seg_owner, circle_owner = [], []  # the surface id each primitive belongs to
+        for i, w in enumerate(self.world.walls):
             colour, period = MATERIALS[w.material]
             segs.append((*w.start, *w.end))
             seg_style.append((*colour, 0.0, w.height, period))
+            seg_owner.append(i)
         circles, circle_style = [], []
-        for o in self.world.objects:
+        for i, o in enumerate(self.world.objects, start=len(self.world.walls)):
             colour = COLOURS[o.colour]
             if o.shape == "box":
                 for edge in geometry.box_edges(np.array([o.x, o.y, o.yaw, *o.size])):
                     segs.append(tuple(edge))
                     seg_style.append((*colour, 0.0, o.height, 0.0))
+                    seg_owner.append(i)
                 continue
             if o.kind == "tree":  # brown trunk, green canopy above the robot
                 circles.append((o.x, o.y, o.size[0]))
                 circle_style.append((*COLOURS["brown"], 0.0, 1.8))
                 circles.append((o.x, o.y, 1.1))
                 circle_style.append((*COLOURS[o.colour], 1.6, o.height))
+                circle_owner += [i, i]
             elif o.kind == "person":  # shirt colour, then a head
                 circles.append((o.x, o.y, o.size[0]))
                 circle_style.append((*colour, 0.0, 1.45))
                 circles.append((o.x, o.y, 0.12))
                 circle_style.append((225, 185, 150, 1.45, o.height))
+                circle_owner += [i, i]
             else:
                 circles.append((o.x, o.y, o.size[0]))
                 circle_style.append((*colour, 0.0, o.height))
+                circle_owner.append(i)
+        self._owner = np.array(seg_owner + circle_owner, dtype=np.int32)  # primitives in style order
         self._segs = np.array(segs, dtype=np.float64).reshape(-1, 4)
         self._seg_len = np.linalg.norm(self._segs[:, 2:] - self._segs[:, :2], axis=1)
         self._circles = np.array(circles, dtype=np.float64).reshape(-1, 3)
@@ -144,6 +160,17 @@ class Renderer:
             images[i:i + batch] = self._render_batch(poses[i:i + batch])
         return images
 
+    def render_surfaces(self, poses: np.ndarray, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+        """The images (N, H, W, 3) uint8 of `render_many` and what each pixel shows (N, H, W) int32: SKY (the sky or
+        ceiling), FLOOR, or the index in `surfaces` of the wall or object whose colour the pixel has."""
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        n = self.size
+        images = np.empty((len(poses), n, n, 3), dtype=np.uint8)
+        surfaces = np.empty((len(poses), n, n), dtype=np.int32)
+        for i in range(0, len(poses), batch):
+            images[i:i + batch], surfaces[i:i + batch] = self._render_batch(poses[i:i + batch], surfaces=True)
+        return images, surfaces
+
     def _segment_hits(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """geometry.ray_segment_hits for rays (N, W, 2) from origins (N, 2), per-segment terms once.
 
@@ -173,8 +200,8 @@ class Renderer:
             t = -b - np.sqrt(disc)
         return np.where((disc >= 0.0) & (t > 1e-6), t, np.inf)
 
-    def _render_batch(self, poses: np.ndarray) -> np.ndarray:
-        """The images (N, H, W, 3) of poses (N, 3).
+    def _render_batch(self, poses: np.ndarray, surfaces: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """The images (N, H, W, 3) of poses (N, 3), with their surface ids (N, H, W) if `surfaces`.
 
         Each pixel is a palette entry: its row's background, or the colour of the nearest hit
         whose vertical span covers it in its column. Colours are computed per column and hit, not
@@ -259,4 +286,10 @@ class Renderer:
         floor = self._floor_start
         np.maximum(runs[:, :floor], self._base_index[:floor], out=index[:, :floor])
         np.maximum(runs[:, floor:], self._base_index[floor:] + dark, out=index[:, floor:])
-        return palette.take(index, axis=0)
+        images = palette.take(index, axis=0)
+        if not surfaces:
+            return images
+        # The same palette indices, read as surfaces: a hit entry's primitive's owner, a background one's row.
+        owners = np.concatenate([np.full(floor, SKY), np.full(n - floor, FLOOR)]).astype(np.int32)
+        owners = np.concatenate([np.repeat(owners, 2), self._owner.take(idx.reshape(-1))])
+        return images, owners.take(index)

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from cast_jax.sim import render
 from cast_jax.sim.constants import WORLD_KINDS
 from cast_jax.sim.explore import explore
 from cast_jax.sim.layouts import generate_world
@@ -61,19 +62,25 @@ def test_renderer_validates_arguments(room):
         Renderer(room, fov=3.2)
 
 
-def _painted(renderer: Renderer, pose: np.ndarray) -> np.ndarray:
-    """The renderer's image by the plain method it must match bit for bit: float spans painted far to near."""
+def _painted(renderer: Renderer, pose: np.ndarray, surfaces: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
+    """The renderer's image by the plain method it must match bit for bit: float spans painted far to near; with
+    `surfaces`, also the id of what each pixel shows, painted the same way."""
     from cast_jax.sim import geometry, render
 
     n, kind, world = renderer.size, renderer.world.kind, renderer.world
     segs = [(*w.start, *w.end) for w in world.walls]
     seg_style = [(*render.MATERIALS[w.material][0], 0.0, w.height, render.MATERIALS[w.material][1])
                  for w in world.walls]
-    for o in world.objects:
+    seg_owner, circle_owner = list(range(len(world.walls))), []
+    for i, o in enumerate(world.objects, start=len(world.walls)):
         if o.shape == "box":
             for edge in geometry.box_edges(np.array([o.x, o.y, o.yaw, *o.size])):
                 segs.append(tuple(edge))
                 seg_style.append((*COLOURS[o.colour], 0.0, o.height, 0.0))
+                seg_owner.append(i)
+        else:  # trees and people are drawn as two stacked circles
+            circle_owner += [i] * (2 if o.kind in ("tree", "person") else 1)
+    owner = np.array(seg_owner + circle_owner)
     segs, circles = np.array(segs).reshape(-1, 4), renderer._circles
     seg_len = np.linalg.norm(segs[:, 2:] - segs[:, :2], axis=1)
     style = renderer._style
@@ -88,6 +95,7 @@ def _painted(renderer: Renderer, pose: np.ndarray) -> np.ndarray:
     top = np.array(render._CEILING[kind] or (110, 160, 225), dtype=np.float64)
     fog = np.array(render._FOG[kind], dtype=np.float64)
     image[~below] = top * (1 - t) * 0.9 + fog * t
+    labels = np.where(below, render.FLOOR, render.SKY)[:, None].repeat(n, axis=1)
     ray_yaw = pose[2] + angles
     dirs = np.stack([np.cos(ray_yaw), np.sin(ray_yaw)], axis=-1)
     light, dark, tile = render._FLOOR[kind]
@@ -125,7 +133,9 @@ def _painted(renderer: Renderer, pose: np.ndarray) -> np.ndarray:
         f = (1.0 - np.exp(-np.where(hit, d, 0.0) / render._FOG_DISTANCE[kind]))[:, None]
         colour = style[idx, :3] * shade[:, None] * (1 - f) + fog * f
         image = np.where(mask[..., None], colour[None], image)
-    return np.clip(image, 0, 255).astype(np.uint8)
+        labels = np.where(mask, owner[idx][None], labels)
+    image = np.clip(image, 0, 255).astype(np.uint8)
+    return (image, labels) if surfaces else image
 
 
 @pytest.mark.parametrize("kind", WORLD_KINDS)
@@ -139,3 +149,22 @@ def test_render_matches_painting_spans_exactly(kind, room):
                 np.testing.assert_array_equal(renderer.render(pose), _painted(renderer, pose))
             np.testing.assert_array_equal(renderer.render_many(poses, batch=3),
                                           np.stack([renderer.render(p) for p in poses]))
+
+
+@pytest.mark.parametrize("kind", WORLD_KINDS)
+def test_render_surfaces_say_what_each_pixel_shows(kind, room):
+    for world in (generate_world(kind, 3), room):
+        renderer = Renderer(world, 40)
+        poses = explore(world, np.random.default_rng(3))[::11]
+        images, surfaces = renderer.render_surfaces(poses, batch=3)
+        np.testing.assert_array_equal(images, renderer.render_many(poses))
+        for pose, labels in zip(poses, surfaces, strict=True):
+            np.testing.assert_array_equal(labels, _painted(renderer, pose, surfaces=True)[1])
+        assert surfaces.min() >= render.SKY and surfaces.max() < len(renderer.surfaces)
+
+
+def test_render_surfaces_name_the_object_ahead(room):
+    renderer = Renderer(room, image_size=64)
+    _, surfaces = renderer.render_surfaces(np.array([[3.0, 0.0, 0.0]]))  # the blue bin 2 m ahead
+    assert renderer.surfaces[surfaces[0, 32, 31]].name == "blue garbage bin"
+    assert surfaces[0, 0, 31] == render.SKY and surfaces[0, 63, 31] == render.FLOOR
