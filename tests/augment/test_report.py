@@ -31,7 +31,9 @@ def test_bound_is_nonnegative_and_at_most_the_command_entropy(data: list[Sample]
     result = bound(data)
     assert result["lower_bound"] >= 0
     assert result["h_command_given_instruction_observation"] <= result["h_command_given_observation"] + 1e-9
-    assert result["h_command_given_observation"] <= math.log2(len({s.command for s in data})) + 1e-9
+    # The bound reports bits to 6 decimals, and rounding is monotone: the rounded entropy is at most the rounded
+    # maximum (log2 3 = 1.5849625007 itself rounds up to 1.584963).
+    assert result["h_command_given_observation"] <= round(math.log2(len({s.command for s in data})), 6) + 1e-9
 
 
 @given(samples)
