@@ -10,8 +10,8 @@ The spans are not painted pixel by pixel: colours are computed once per column a
 is rasterised as runs of palette entries, and frames can be drawn in batches (`render_many`). The
 images are bit-identical to painting the spans back to front in floats (tests/sim pin this).
 
-`render_surfaces` also says what each pixel shows (the sky or ceiling, the floor, which wall, which object): the
-dense labels a from-scratch vision encoder can be pretrained on (`cast_jax.sim.scene_labels`).
+`render_surfaces` also says what each pixel shows (the sky or ceiling, the floor, which wall, which object): dense
+labels for perception targets (per-patch kinds and colours, the named object's pixels).
 """
 
 from __future__ import annotations
@@ -153,23 +153,26 @@ class Renderer:
         Frames are drawn `batch` at a time: numpy's per-call overhead, which dominates one small
         frame, is shared by the batch; larger batches than the default leave the CPU caches.
         """
-        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-        n = self.size
-        images = np.empty((len(poses), n, n, 3), dtype=np.uint8)
-        for i in range(0, len(poses), batch):
-            images[i:i + batch] = self._render_batch(poses[i:i + batch])
-        return images
+        return self._render_batches(poses, batch, surfaces=False)[0]
 
     def render_surfaces(self, poses: np.ndarray, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
         """The images (N, H, W, 3) uint8 of `render_many` and what each pixel shows (N, H, W) int32: SKY (the sky or
         ceiling), FLOOR, or the index in `surfaces` of the wall or object whose colour the pixel has."""
+        images, surfaces = self._render_batches(poses, batch, surfaces=True)
+        return images, surfaces
+
+    def _render_batches(self, poses: np.ndarray, batch: int, surfaces: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """`_render_batch` over poses (N, 3), `batch` frames at a time, into preallocated outputs."""
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
         n = self.size
         images = np.empty((len(poses), n, n, 3), dtype=np.uint8)
-        surfaces = np.empty((len(poses), n, n), dtype=np.int32)
+        ids = np.empty((len(poses), n, n), dtype=np.int32) if surfaces else None
         for i in range(0, len(poses), batch):
-            images[i:i + batch], surfaces[i:i + batch] = self._render_batch(poses[i:i + batch], surfaces=True)
-        return images, surfaces
+            if ids is None:
+                images[i:i + batch] = self._render_batch(poses[i:i + batch])
+            else:
+                images[i:i + batch], ids[i:i + batch] = self._render_batch(poses[i:i + batch], surfaces=True)
+        return images, ids
 
     def _segment_hits(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """geometry.ray_segment_hits for rays (N, W, 2) from origins (N, 2), per-segment terms once.

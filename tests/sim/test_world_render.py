@@ -65,7 +65,7 @@ def test_renderer_validates_arguments(room):
 def _painted(renderer: Renderer, pose: np.ndarray, surfaces: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
     """The renderer's image by the plain method it must match bit for bit: float spans painted far to near; with
     `surfaces`, also the id of what each pixel shows, painted the same way."""
-    from cast_jax.sim import geometry, render
+    from cast_jax.sim import geometry
 
     n, kind, world = renderer.size, renderer.world.kind, renderer.world
     segs = [(*w.start, *w.end) for w in world.walls]
