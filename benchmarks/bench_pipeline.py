@@ -4,7 +4,7 @@ Measures the full training pipeline: read -> chunk (horizon 8) -> shuffle (encod
 224 -> batch 32 -> prompt and action tokens (make_model_inputs). Each thread count runs in a fresh
 subprocess, so peak RSS is that configuration's own.
 
-    python benchmarks/bench_pipeline.py --data_dir /tmp/navbench/data --threads 1 2 4
+    python benchmarks/bench_pipeline.py --data_dir /tmp/navbench/data --threads 1 2 4 [--autotune]
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ def run_one(args: argparse.Namespace, threads: int) -> dict:
         normalization=Normalization.BOUNDS,
         shuffle_buffer=args.shuffle_buffer,
         num_threads=threads,
+        autotune=args.autotune,
         statistics_dir=str(work / "stats"),
     )
     pipeline = DataPipeline(config, tokenizer=spec)  # statistics come from the cache after the first run
@@ -76,6 +77,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=10, help="batches before timing (fills the shuffle buffer)")
     parser.add_argument("--batches", type=int, default=100)
     parser.add_argument("--work_dir", default=None)
+    parser.add_argument("--autotune", action="store_true", help="tf.data autotuning on (PipelineConfig.autotune)")
     parser.add_argument("--_child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.work_dir is None:

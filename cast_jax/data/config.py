@@ -162,7 +162,12 @@ class PipelineConfig:
         prefetch depth, this bounds RAM.
       episode_buffer: episodes interleaved when flattening to frames (decorrelates neighbours).
       num_threads: tf.data worker threads (parallel reads, transforms and decoding).
-      ram_budget_gb: tf.data autotune's RAM budget.
+      autotune: let tf.data's autotuner resize buffers and parallelism as it runs (within `ram_budget_gb`).
+        Off, the stages run with `num_threads` and their fixed buffer depths. Off by default: the stages'
+        parallelism is set explicitly, and an autotuned iterator's destruction waits for its tuning thread
+        (about 0.5 s), which piles up where a program makes and drops many pipelines (the experiment's arms
+        and evaluations: collections of their garbage took 20-70 s each).
+      ram_budget_gb: tf.data autotune's RAM budget (with `autotune`).
       seed: everything random (file order, shuffles, instruction choice, augmentation) derives from it.
       on_bad_episode: NaN/inf values, observed steps without an image, short episodes: raise, or skip
         and count (`DataPipeline.skip_counts`).
@@ -180,6 +185,7 @@ class PipelineConfig:
     shuffle_buffer: int = 10_000
     episode_buffer: int = 16
     num_threads: int = 8
+    autotune: bool = False
     ram_budget_gb: float = 4.0
     seed: int = 0
     on_bad_episode: OnBad = "error"

@@ -31,7 +31,7 @@ import numpy as np
 import tensorflow as tf
 from tqdm import tqdm
 
-from cast_jax.data import batches, frames, mixture, rlds, statistics, trajectory
+from cast_jax.data import batches, frames, mixture, rlds, statistics, tfdata, trajectory
 from cast_jax.data.config import DataSource, Normalization, PipelineConfig, to_dict
 from cast_jax.data.normalization import ActionNormalization
 from cast_jax.data.schema import BRANCH_NAMES
@@ -285,6 +285,7 @@ class DataPipeline:
 
                 ds = self._trajectories(source, full=True, counter=counter)
                 ds = ds.map(per_episode, num_parallel_calls=cfg.num_threads, deterministic=True).prefetch(4)
+                ds = ds.with_options(self._options())
                 total = source.split_info.num_examples
                 desc = f"statistics {source.spec.display_name}"
                 for targets, mask in tqdm(self._guarded(iter(ds)), desc=desc, total=total, unit="ep", leave=False):
@@ -364,12 +365,14 @@ class DataPipeline:
             num_parallel_calls=cfg.num_threads, deterministic=True,
         )
         ds = ds.batch(cfg.batch_size, drop_remainder=self.train).prefetch(2)
-        options = tf.data.Options()
-        options.deterministic = True
-        options.threading.private_threadpool_size = cfg.num_threads
-        options.autotune.ram_budget = int(cfg.ram_budget_gb * 2**30)
+        return ds.with_options(self._options())
+
+    def _options(self) -> tf.data.Options:
+        """The options of every dataset this pipeline iterates (the stream and the statistics pass)."""
+        cfg = self.config
+        options = tfdata.options(threads=cfg.num_threads, autotune=cfg.autotune, ram_budget_gb=cfg.ram_budget_gb)
         options.experimental_external_state_policy = tf.data.experimental.ExternalStatePolicy.IGNORE  # skip counters
-        return ds.with_options(options)
+        return options
 
     # --- iteration ---------------------------------------------------------------------------------
 

@@ -515,9 +515,11 @@ def canonical_records(folder: Path) -> None:
     """
     import tensorflow as tf
 
+    from cast_jax.data.tfdata import untuned
+
     for path in sorted(folder.rglob("*.tfrecord-*")):
         tmp = path.with_name(path.name + ".tmp")
         with tf.io.TFRecordWriter(str(tmp)) as writer:
-            for record in tf.data.TFRecordDataset(str(path)).as_numpy_iterator():
+            for record in untuned(tf.data.TFRecordDataset(str(path))).as_numpy_iterator():
                 writer.write(tf.train.Example.FromString(record).SerializeToString(deterministic=True))
         tmp.replace(path)

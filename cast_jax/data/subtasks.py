@@ -22,7 +22,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from cast_jax import fs
-from cast_jax.data import rlds, schema
+from cast_jax.data import rlds, schema, tfdata
 from cast_jax.data.config import DataSource
 from cast_jax.errors import InputError
 
@@ -178,5 +178,5 @@ def labeled_episodes(source: DataSource, labels_path: str) -> Iterator[LabeledEp
     labels = read_labels(labels_path)
     builder = rlds.open_builder(source)
     ds = rlds.read_episodes(builder, source.split, shuffle=False, seed=0, num_threads=1).map(rlds.stack_steps)
-    for episode in tfds.as_numpy(ds):
+    for episode in tfds.as_numpy(tfdata.untuned(ds)):
         yield attach_labels(episode, labels)

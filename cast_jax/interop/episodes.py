@@ -291,9 +291,10 @@ def read_split(builder: Any, split: str, layout: Layout = NAVIGATION) -> Iterato
     import tensorflow_datasets as tfds
 
     from cast_jax.data.rlds import _skip_image_decoding
+    from cast_jax.data.tfdata import untuned
 
     ds = builder.as_dataset(split=split, shuffle_files=False, read_config=tfds.ReadConfig(try_autocache=False),
                             decoders=_skip_image_decoding(builder.info.features))
     flat = ds.map(lambda episode: _flatten(episode, layout), num_parallel_calls=2, deterministic=True)
-    for episode in flat.prefetch(2).as_numpy_iterator():
+    for episode in untuned(flat.prefetch(2)).as_numpy_iterator():
         yield export_episode(episode, layout)

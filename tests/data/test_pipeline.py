@@ -278,3 +278,11 @@ def test_held_chunk_ends_stand_still_and_train(gnm_data, tmp_path, spm_model_pat
     assert last_seen == len({e.decode() for e in batch["episode_id"]})
     with pytest.raises(ValueError, match="chunk_end must be one of"):
         TrajectoryConfig(chunk_end="repeat")
+
+
+@pytest.mark.parametrize("autotune", [False, True])
+def test_autotuning_is_off_unless_asked_for(branch_data, tmp_path, autotune):
+    cfg = pipeline_config([cast_source(branch_data.data_dir, branches=("hindsight",))], tmp_path, autotune=autotune)
+    options = DataPipeline(cfg).tf_dataset.options()
+    assert options.autotune.enabled is autotune
+    assert options.deterministic and options.threading.private_threadpool_size == cfg.num_threads
