@@ -1,6 +1,7 @@
 """The experiment's sizes, in one place: how much data, how long each model trains, how it is evaluated.
 
-    tiny  the end-to-end test: 9 trajectories at 32 px, a 2-step atomic policy, 10 VLA steps of nav:demo's
+    tiny  the end-to-end test: 9 trajectories at 32 px, a 2-step atomic policy (a few thousand parameters, 4
+          diffusion steps, batch 8: `atomic_overrides`), 10 VLA steps of nav:demo's
           small model at batch 8 (one validation batch at the end, for the diagnostics), 1 trial on 3 tasks
           (one per category). Checks the plumbing, not CAST.
     demo  python -m cast_jax.demo's sizes: 60 trajectories at 64 px, an 800-step atomic policy, nav:demo
@@ -31,10 +32,12 @@ class Scale:
     tasks: tuple[str, ...] | None = None  # benchmark task selectors; None = all 27
     augment_variant: str = "demo"  # configs/augment.py variant
     demo_worlds: int = 40  # worlds per task of the planner_demos arm's data (cast_jax.sim.demonstrations)
+    atomic_overrides: tuple[tuple[str, Any], ...] = ()  # applied to the atomic policy's config (demo variant)
 
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        d["nav_overrides"] = [[k, v] for k, v in self.nav_overrides]
+        for key in ("nav_overrides", "atomic_overrides"):
+            d[key] = [[k, list(v) if isinstance(v, tuple) else v] for k, v in d[key]]
         d["tasks"] = None if self.tasks is None else list(self.tasks)
         return d
 
@@ -46,7 +49,14 @@ SCALES: dict[str, Scale] = {
                        ("eval.num_batches", 1), ("save_interval", 10),
                        ("log_interval", 5), ("optimizer.warmup_steps", 2), ("data.shuffle_buffer", 64),
                        ("model.vision.image_size", 28)),
-        trials=1, tasks=("office/chair", "office/door_on_right", "kitchen/windows"), demo_worlds=2),
+        trials=1, tasks=("office/chair", "office/door_on_right", "kitchen/windows"), demo_worlds=2,
+        # A few-thousand-parameter policy (seconds to compile; the demo variant's takes about 30 s to compile its
+        # train step and sampler on a CPU) with 4 diffusion steps: this scale checks the plumbing, not the policy.
+        atomic_overrides=(("model.encoder_depth", 0.2), ("model.encoder_head_channels", 64), ("model.embed_dim", 32),
+                          ("model.fusion_layers", 1), ("model.fusion_heads", 2), ("model.unet_dims", (16, 32)),
+                          ("model.norm_groups", 4), ("model.mlp_width", 32), ("model.mlp_blocks", 1),
+                          ("model.time_embed_dim", 16), ("model.diffusion_steps", 4), ("batch_size", 8),
+                          ("data.shuffle_buffer", 100))),
     "demo": Scale("demo", num_trajectories=60, image_size=64, atomic_steps=800, nav_variant="demo", trials=2),
     "sim": Scale("sim", num_trajectories=300, image_size=64, atomic_steps=1500, nav_variant="sim", trials=5,
                  augment_variant="sim", demo_worlds=100),

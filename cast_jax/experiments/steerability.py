@@ -121,7 +121,8 @@ def run_seed(args: dict[str, Any], seed: int, started: float) -> SeedResults:
     src = root / demo.GENERATED / "data"
     stages.run("explore", lambda: (demo.explore(root, fields), {"trajectories": scale.num_trajectories})[1],
                f"explore {scale.num_trajectories} trajectories at {scale.image_size} px")
-    atomic = demo.atomic_config(root, fields)
+    atomic = scales.apply_overrides(demo.atomic_config(root, fields), scale.atomic_overrides,
+                                    f"scale {scale.name}: atomic:demo")
     needs_atomic = bool(trained) or any(a.baseline == "hierarchical" for a in chosen)
     if needs_atomic and stages.run("atomic", lambda: runs.train_to_end(atomic),
                                    f"atomic policy, {atomic.num_steps} steps in {atomic.workdir}") is None:
