@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import fcntl
 import gc
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import pytest
@@ -75,11 +78,31 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 @pytest.fixture(scope="session")
 def atomic_run(tmp_path_factory) -> str:
-    """The workdir of the tiny atomic policy of tests/atomic trained for one step, made once per session for
-    every test that draws from a trained atomic policy (read it, do not write into it)."""
+    """The workdir of the tiny atomic policy of tests/atomic trained for one step, made once per session (by the
+    first xdist worker to ask for it) for every test that draws from a trained atomic policy (read it, do not
+    write into it)."""
     from tests.atomic.conftest import train_tiny_run
 
-    return train_tiny_run(tmp_path_factory.mktemp("atomic_run"))
+    return _made_once(_session_folder(tmp_path_factory) / "atomic_run", train_tiny_run)
+
+
+def _session_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's temporary folder, which an xdist worker's own (`popen-gw<N>`) sits in."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def _made_once(folder: Path, make: Callable[[Path], str]) -> str:
+    """`make(folder)`'s result, made by the first process of the session to ask; the others wait on a file lock
+    meanwhile, then read it (each worker would otherwise train its own copy: 35-50 s of CPU on two cores)."""
+    done = folder.with_name(folder.name + ".done")
+    with open(folder.with_name(folder.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when a worker dies holding it
+        if not done.is_file():
+            shutil.rmtree(folder, ignore_errors=True)  # what a worker that died while making it left
+            folder.mkdir(parents=True)
+            done.write_text(make(folder))
+        return done.read_text()
 
 
 @pytest.fixture(scope="session")
