@@ -40,7 +40,7 @@ import ml_collections
 from cast_jax import cli
 from cast_jax.experiments import report, runs
 from cast_jax.experiments.arms import Arm, Augmentation, parse_arms
-from cast_jax.experiments.scales import apply_overrides
+from cast_jax.experiments.scales import TINY_ATOMIC_MODEL, apply_overrides
 
 FORMAT = "cast_jax.experiments.manipulation/1"
 DEMOS, ATOMIC_DATA, ATOMIC, AUGMENTED = "demos", "atomic_data", "atomic", "augmented"
@@ -106,10 +106,7 @@ SCALES: dict[str, Scale] = {
     # The end-to-end test: checks the plumbing (every stage, both arms, the report), not CAST.
     "tiny": Scale(
         "tiny", episodes=4, val_episodes=1, image_size=32, atomic_steps=2,
-        atomic_overrides=(("model.input_size", (32, 32)), ("model.image_size", (32, 32)), ("model.encoder_depth", 0.2),
-                          ("model.encoder_head_channels", 64), ("model.embed_dim", 32), ("model.fusion_layers", 1),
-                          ("model.fusion_heads", 2), ("model.mlp_width", 32), ("model.mlp_blocks", 1),
-                          ("model.time_embed_dim", 16), ("model.diffusion_steps", 4),
+        atomic_overrides=(("model.input_size", (32, 32)), ("model.image_size", (32, 32)), *TINY_ATOMIC_MODEL,
                           ("batch_size", 8), ("eval_interval", 0), ("data.eval_split", ""), ("save_interval", 2),
                           ("log_interval", 1), ("optimizer.warmup_steps", 0), ("data.shuffle_buffer", 100),
                           ("data.num_threads", 1), ("checkpoint.async_save", False)),

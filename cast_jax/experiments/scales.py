@@ -42,6 +42,14 @@ class Scale:
         return d
 
 
+# The atomic policy of both experiments' tiny scales (configs/atomic.py fields): a few thousand parameters and 4
+# diffusion steps. Its train step and parameter initialisation compile in about 18 s under the tests' compile
+# flags, against about 29 s for the demo variant's model; those scales check the plumbing, not the policy.
+TINY_ATOMIC_MODEL: tuple[tuple[str, Any], ...] = (
+    ("model.encoder_depth", 0.2), ("model.encoder_head_channels", 64), ("model.embed_dim", 32),
+    ("model.fusion_layers", 1), ("model.fusion_heads", 2), ("model.mlp_width", 32), ("model.mlp_blocks", 1),
+    ("model.time_embed_dim", 16), ("model.diffusion_steps", 4))
+
 SCALES: dict[str, Scale] = {
     "tiny": Scale(
         "tiny", num_trajectories=9, image_size=32, atomic_steps=2, nav_variant="demo",
@@ -50,13 +58,8 @@ SCALES: dict[str, Scale] = {
                        ("log_interval", 5), ("optimizer.warmup_steps", 2), ("data.shuffle_buffer", 64),
                        ("model.vision.image_size", 28)),
         trials=1, tasks=("office/chair", "office/door_on_right", "kitchen/windows"), demo_worlds=2,
-        # A few-thousand-parameter policy (seconds to compile; the demo variant's takes about 30 s to compile its
-        # train step and sampler on a CPU) with 4 diffusion steps: this scale checks the plumbing, not the policy.
-        atomic_overrides=(("model.encoder_depth", 0.2), ("model.encoder_head_channels", 64), ("model.embed_dim", 32),
-                          ("model.fusion_layers", 1), ("model.fusion_heads", 2), ("model.unet_dims", (16, 32)),
-                          ("model.norm_groups", 4), ("model.mlp_width", 32), ("model.mlp_blocks", 1),
-                          ("model.time_embed_dim", 16), ("model.diffusion_steps", 4), ("batch_size", 8),
-                          ("data.shuffle_buffer", 100))),
+        atomic_overrides=(*TINY_ATOMIC_MODEL, ("model.unet_dims", (16, 32)), ("model.norm_groups", 4),
+                          ("batch_size", 8), ("data.shuffle_buffer", 100))),
     "demo": Scale("demo", num_trajectories=60, image_size=64, atomic_steps=800, nav_variant="demo", trials=2),
     "sim": Scale("sim", num_trajectories=300, image_size=64, atomic_steps=1500, nav_variant="sim", trials=5,
                  augment_variant="sim", demo_worlds=100),
