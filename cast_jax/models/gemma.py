@@ -93,18 +93,29 @@ class Attention(nn.Module):
         mask: jax.Array,
         cache: KVCache | None,
         cache_index: jax.Array | int,
+        rows: jax.Array | None = None,
     ) -> tuple[jax.Array, KVCache | None]:
-        """x [B, T, D], positions [B, T], mask [B, T, S]; cache (k, v) [B, S, K, H] written at cache_index."""
+        """x [B, T, D], positions [B, T], mask [B, T, S]; cache (k, v) [B, S, K, H] written at cache_index.
+
+        With `rows` int [B, R], only those positions query (the output is [B, R, D]); all T give keys and values.
+        """
         c = self.config
         kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
+        q_positions = positions
+        if rows is not None:
+            mask = jnp.take_along_axis(mask, rows[..., None], axis=1)
+            q_positions = jnp.take_along_axis(positions, rows, axis=1)
         if c.num_kv_heads == c.num_heads:
             qkv = Einsum((3, c.num_heads, c.width, c.head_dim), _init(2, 3, (0,)), name="qkv_einsum", **kw)
-            q, k, v = qkv("BTD,SNDH->SBTNH", x)
+            q, k, v = qkv("BTD,SNDH->SBTNH", x)  # one weight for all three: queries at every row, then chosen
+            if rows is not None:
+                q = jnp.take_along_axis(q, rows[..., None, None], axis=1)
         else:
-            q = Einsum((c.num_heads, c.width, c.head_dim), _init(1, 2), name="q_einsum", **kw)("BTD,NDH->BTNH", x)
+            xq = x if rows is None else jnp.take_along_axis(x, rows[..., None], axis=1)
+            q = Einsum((c.num_heads, c.width, c.head_dim), _init(1, 2), name="q_einsum", **kw)("BTD,NDH->BTNH", xq)
             kv = Einsum((2, c.num_kv_heads, c.width, c.head_dim), _init(2, 3, (0,)), name="kv_einsum", **kw)
             k, v = kv("BSD,CKDH->CBSKH", x)
-        q = attention.apply_rope(q, positions, c.rope_base) * jnp.asarray(c.head_dim**-0.5, self.dtype)
+        q = attention.apply_rope(q, q_positions, c.rope_base) * jnp.asarray(c.head_dim**-0.5, self.dtype)
         k = attention.apply_rope(k, positions, c.rope_base)
         if cache is not None:
             k = jax.lax.dynamic_update_slice_in_dim(cache[0], k.astype(cache[0].dtype), cache_index, axis=1)
@@ -146,11 +157,14 @@ class Block(nn.Module):
     param_dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, cache, positions, mask, cache_index):
+    def __call__(self, x, cache, positions, mask, cache_index, rows=None):
+        """x [B, T, D] -> [B, T, D], or [B, R, D] for `rows` int [B, R] (see `Attention`)."""
         c = self.config
         kw = {"dtype": self.dtype, "param_dtype": self.param_dtype}
         h = RMSNorm(c.norm_eps, self.param_dtype, name="pre_attention_norm")(x)
-        h, cache = Attention(c, name="attn", **kw)(h, positions, mask, cache, cache_index)
+        h, cache = Attention(c, name="attn", **kw)(h, positions, mask, cache, cache_index, rows)
+        if rows is not None:
+            x = jnp.take_along_axis(x, rows[..., None], axis=1)
         x = x + h
         h = RMSNorm(c.norm_eps, self.param_dtype, name="pre_ffw_norm")(x)
         x = x + FeedForward(c.width, c.mlp_dim, name="mlp", **kw)(h)
@@ -229,6 +243,31 @@ class Gemma(nn.Module):
         """
         x, cache = self.layers(x.astype(self.dtype), cache, positions, mask, cache_index)
         return self.final_norm(x), cache
+
+    def prefill(
+        self, x: jax.Array, positions: jax.Array, mask: jax.Array, cache: KVCache, rows: jax.Array
+    ) -> tuple[jax.Array, KVCache]:
+        """`__call__` into a fresh cache when only the hidden states at `rows` int [B, R] are wanted (a prompt's
+        last real token): the last layer computes every position's keys and values, but its attention output and
+        MLP at those rows only (1 of the `bench` prompt's 280 positions: a seventh of its prefill FLOPs).
+
+        Returns:
+          final-normed hidden states [B, R, D] and the cache (k, v), each [L, B, S, K, H].
+        """
+        # The scanned stack's parameters [L, ...]: the first L - 1 layers in a scan, then the last on its rows;
+        # per layer the same arithmetic as `self.layers`.
+        stacked = self.variables["params"]["layers"]
+        block = Block(self.config, dtype=self.dtype, param_dtype=self.param_dtype, parent=None)
+
+        def layer(x, xs):
+            params, k, v = xs
+            x, (k, v) = block.apply({"params": params}, x, (k, v), positions, mask, 0)
+            return x, (k, v)
+
+        x, (k, v) = jax.lax.scan(layer, x.astype(self.dtype), jax.tree.map(lambda a: a[:-1], (stacked, *cache)))
+        params, k_last, v_last = jax.tree.map(lambda a: a[-1], (stacked, *cache))
+        x, (k_last, v_last) = block.apply({"params": params}, x, (k_last, v_last), positions, mask, 0, rows)
+        return self.final_norm(x), (jnp.concatenate([k, k_last[None]]), jnp.concatenate([v, v_last[None]]))
 
     def logits(self, hidden: jax.Array, token_ids: jax.Array | None = None) -> jax.Array:
         return self.embedder.decode(hidden, token_ids)

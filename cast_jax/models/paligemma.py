@@ -140,10 +140,11 @@ class PaliGemma(nn.Module):
             raise ValueError(f"cache_size {cache_size} is smaller than the prompt ({length} tokens with the image)")
         pad = cache_size - length
         mask = jnp.pad(attention.make_attention_mask(full_input_mask, full_mask_ar), ((0, 0), (0, 0), (0, pad)))
-        cache = self.llm_cache(b, cache_size)
-        hidden, cache = self.llm(x, attention.positions_from_mask(full_input_mask), mask, cache, 0)
         last = jnp.max(jnp.where(full_input_mask, jnp.arange(length), -1), axis=1)
-        logits = self.llm.logits(jnp.take_along_axis(hidden, last[:, None, None], axis=1)[:, 0], token_ids)
+        # Only the last real token's hidden state is read: the last layer's output is computed there alone.
+        hidden, cache = self.llm.prefill(x, attention.positions_from_mask(full_input_mask), mask,
+                                         self.llm_cache(b, cache_size), last[:, None])
+        logits = self.llm.logits(hidden[:, 0], token_ids)
         cache_mask = jnp.pad(full_input_mask, ((0, 0), (0, pad)))
         return logits, cache, cache_mask, jnp.sum(full_input_mask, axis=1, dtype=jnp.int32)
 

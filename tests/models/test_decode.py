@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cast_jax.models import decode
+from cast_jax.models import attention, decode
 from cast_jax.models import paligemma as pg
 from cast_jax.tokenizers import vocab
 from tests.models.conftest import HEAD_LAYOUTS, context_dependent, init, random_inputs, tiny_config
@@ -26,6 +26,28 @@ def test_cached_greedy_equals_full_recomputation(layout):
     full = decode.generate(model, params, image, tokens, input_mask, mask_ar, max_new_tokens=12, use_cache=False)
     np.testing.assert_array_equal(cached, full)
     assert len(np.unique(np.asarray(cached))) > 3  # not a degenerate constant output
+
+
+def test_prefill_logits_and_cache_match_the_full_forward(layout):
+    """The prefill runs its last layer at the last real token only: its logits are the full forward's there, and
+    every layer's keys and values are those of a forward over the whole prompt (the cache a step reads)."""
+    model, params, image, tokens, input_mask, mask_ar = _setup(layout)
+    length = model.config.vision.num_patches + tokens.shape[1]
+    logits, (k, v), cache_mask, _ = model.apply({"params": params}, image, tokens, input_mask, mask_ar, length + 3,
+                                                method=pg.PaliGemma.prefill)
+    last = input_mask.sum(axis=1) - 1
+    full = model.apply({"params": params}, image, tokens, input_mask, mask_ar, last[:, None])[:, 0]
+    np.testing.assert_allclose(logits, full, rtol=1e-5, atol=1e-5)
+
+    def every_layer(mdl):  # the scanned stack over the whole prompt, writing a cache: no rows chosen anywhere
+        x, full_input, full_ar = mdl._embed_sequence(image, tokens, input_mask, mask_ar)
+        mask = jnp.pad(attention.make_attention_mask(full_input, full_ar), ((0, 0), (0, 0), (0, 3)))
+        return mdl.llm(x, attention.positions_from_mask(full_input), mask, mdl.llm_cache(len(tokens), length + 3), 0)
+
+    _, (k_full, v_full) = model.apply({"params": params}, method=every_layer)
+    real = np.asarray(cache_mask)[None, :, :, None, None]
+    np.testing.assert_allclose(np.where(real, k, 0), np.where(real, k_full, 0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.where(real, v, 0), np.where(real, v_full, 0), rtol=1e-6, atol=1e-6)
 
 
 def test_cached_sampling_equals_full_recomputation(setup):
