@@ -1,7 +1,9 @@
-"""Small pieces shared by the SigLIP and Gemma modules: dtypes, the remat policy table, the MLPs' gelu."""
+"""Small pieces shared by the SigLIP and Gemma modules: dtypes, the remat policy table, the dense layers' matmul,
+the MLPs' gelu."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -25,6 +27,28 @@ def dtype_of(name: str) -> Any:
     if name not in DTYPES:
         raise ValueError(f"unknown dtype {name!r}; expected one of {sorted(DTYPES)}")
     return DTYPES[name]
+
+
+def dot_2d(lhs: jax.Array, rhs: jax.Array, dimension_numbers: Any, precision: Any = None,
+           preferred_element_type: Any = None) -> jax.Array:
+    """`jax.lax.dot_general` (a Flax `dot_general`), computed as one 2-D matmul when `lhs` [..., *K] is contracted
+    on its trailing axes with the leading axes of `rhs` [*K, *N], in order and without batch axes (every dense
+    layer): -> [..., *N]; any other product is passed on unchanged.
+
+    XLA's CPU backend runs the N-D form of the same product far slower, and in its backward pass writes
+    activations transposed (a GeGLU MLP of the `bench` text tower, fwd + bwd: 353 ms as 2-D matmuls, 488 ms as
+    3-D einsums). The reshapes are free: both operands are contiguous.
+    """
+    (lhs_contract, rhs_contract), (lhs_batch, rhs_batch) = dimension_numbers
+    n = len(lhs_contract)
+    trailing = tuple(range(lhs.ndim - n, lhs.ndim))
+    if lhs_batch or rhs_batch or tuple(lhs_contract) != trailing or tuple(rhs_contract) != tuple(range(n)):
+        return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
+                                   preferred_element_type=preferred_element_type)
+    k = math.prod(rhs.shape[:n])
+    out = jax.lax.dot_general(lhs.reshape(-1, k), rhs.reshape(k, -1), (((1,), (0,)), ((), ())),
+                              precision=precision, preferred_element_type=preferred_element_type)
+    return out.reshape(*lhs.shape[:lhs.ndim - n], *rhs.shape[n:])
 
 
 def check_remat_policy(name: str) -> None:

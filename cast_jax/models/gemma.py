@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from cast_jax.models import attention
-from cast_jax.models.common import REMAT_POLICIES, gelu_tanh
+from cast_jax.models.common import REMAT_POLICIES, dot_2d, gelu_tanh
 
 KVCache = tuple[jax.Array, jax.Array]  # (k, v), each [L, B, S, K, H]
 
@@ -67,7 +67,7 @@ class RMSNorm(nn.Module):
 
 
 class Einsum(nn.Module):
-    """A weight `w` of a fixed shape, applied with an einsum equation (big_vision's naming)."""
+    """A weight `w` of a fixed shape (big_vision's naming: its checkpoints apply it with an einsum)."""
 
     shape: tuple[int, ...]
     init: Any
@@ -75,9 +75,13 @@ class Einsum(nn.Module):
     param_dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, eqn: str, x: jax.Array) -> jax.Array:
-        w = self.param("w", self.init, self.shape, self.param_dtype)
-        return jnp.einsum(eqn, x, w.astype(self.dtype))
+    def __call__(self, x: jax.Array, axes: tuple[int, ...]) -> jax.Array:
+        """x [..., *K] times `w` contracted on its `axes` (sizes K): [..., *the other axes of `w`, in order].
+
+        One 2-D matmul (`dot_2d`), on `w` moved so that `axes` lead (a copy of the weight where they do not)."""
+        w = self.param("w", self.init, self.shape, self.param_dtype).astype(self.dtype)
+        w = jnp.moveaxis(w, axes, tuple(range(len(axes))))
+        return dot_2d(x, w, ((tuple(range(x.ndim - len(axes), x.ndim)), tuple(range(len(axes)))), ((), ())))
 
 
 class Attention(nn.Module):
@@ -107,14 +111,16 @@ class Attention(nn.Module):
             q_positions = jnp.take_along_axis(positions, rows, axis=1)
         if c.num_kv_heads == c.num_heads:
             qkv = Einsum((3, c.num_heads, c.width, c.head_dim), _init(2, 3, (0,)), name="qkv_einsum", **kw)
-            q, k, v = qkv("BTD,SNDH->SBTNH", x)  # one weight for all three: queries at every row, then chosen
+            qkv = qkv(x, (2,))  # [B, T, 3, N, H]: one weight for all three, queries at every row, then chosen
+            q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
             if rows is not None:
                 q = jnp.take_along_axis(q, rows[..., None, None], axis=1)
         else:
             xq = x if rows is None else jnp.take_along_axis(x, rows[..., None], axis=1)
-            q = Einsum((c.num_heads, c.width, c.head_dim), _init(1, 2), name="q_einsum", **kw)("BTD,NDH->BTNH", xq)
+            q = Einsum((c.num_heads, c.width, c.head_dim), _init(1, 2), name="q_einsum", **kw)(xq, (1,))
             kv = Einsum((2, c.num_kv_heads, c.width, c.head_dim), _init(2, 3, (0,)), name="kv_einsum", **kw)
-            k, v = kv("BSD,CKDH->CBSKH", x)
+            kv = kv(x, (2,))  # [B, S, 2, K, H]
+            k, v = kv[:, :, 0], kv[:, :, 1]
         q = attention.apply_rope(q, q_positions, c.rope_base) * jnp.asarray(c.head_dim**-0.5, self.dtype)
         k = attention.apply_rope(k, positions, c.rope_base)
         if cache is not None:
@@ -122,9 +128,7 @@ class Attention(nn.Module):
             v = jax.lax.dynamic_update_slice_in_dim(cache[1], v.astype(cache[1].dtype), cache_index, axis=1)
             cache = (k, v)
         out = attention.dot_product_attention(q, k.astype(self.dtype), v.astype(self.dtype), mask)
-        out = Einsum((c.num_heads, c.head_dim, c.width), _init((0, 1), 2), name="attn_vec_einsum", **kw)(
-            "BTNH,NHD->BTD", out
-        )
+        out = Einsum((c.num_heads, c.head_dim, c.width), _init((0, 1), 2), name="attn_vec_einsum", **kw)(out, (0, 1))
         return out, cache
 
 
@@ -140,13 +144,12 @@ class FeedForward(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         gating = self.param("gating_einsum", _init(1, 2, (0,)), (2, self.width, self.mlp_dim), self.param_dtype)
         linear = self.param("linear", _init(0, 1), (self.mlp_dim, self.width), self.param_dtype)
-        # Two einsums, not one over "CDF": with the slot axis ahead of D, XLA's CPU dot needs the [2, D, F]
+        # Two products, not one over "CDF": with the slot axis ahead of D, XLA's CPU dot needs the [2, D, F]
         # weight transposed and copies it on every call (most of a one-token decoding step's time).
         gating = gating.astype(self.dtype)
-        gate = jnp.einsum("BTD,DF->BTF", x, gating[0])
-        up = jnp.einsum("BTD,DF->BTF", x, gating[1])
-        hidden = gelu_tanh(gate) * up
-        return jnp.einsum("BTF,FD->BTD", hidden, linear.astype(self.dtype))
+        dense = lambda h, w: dot_2d(h, w, (((h.ndim - 1,), (0,)), ((), ())))
+        hidden = gelu_tanh(dense(x, gating[0])) * dense(x, gating[1])
+        return dense(hidden, linear.astype(self.dtype))
 
 
 class Block(nn.Module):

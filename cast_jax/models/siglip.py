@@ -23,7 +23,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cast_jax.models.common import REMAT_POLICIES, gelu_tanh
+from cast_jax.models.common import REMAT_POLICIES, dot_2d, gelu_tanh
 
 LAYER_NORM_EPS = 1e-6
 
@@ -63,7 +63,7 @@ class MultiHeadDotProductAttention(nn.Module):
         width = x.shape[-1]
         head_dim = width // self.num_heads
         dense = lambda name: nn.DenseGeneral(
-            (self.num_heads, head_dim), dtype=self.dtype, param_dtype=self.param_dtype, name=name
+            (self.num_heads, head_dim), dtype=self.dtype, param_dtype=self.param_dtype, dot_general=dot_2d, name=name
         )
         q, k, v = dense("query")(x), dense("key")(x), dense("value")(x)
         q = q * jnp.asarray(head_dim**-0.5, self.dtype)
@@ -71,7 +71,7 @@ class MultiHeadDotProductAttention(nn.Module):
         probs = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
         out = jnp.einsum("bnts,bsnh->btnh", probs, v)
         return nn.DenseGeneral(width, axis=(-2, -1), dtype=self.dtype, param_dtype=self.param_dtype,
-                               name="out")(out)
+                               dot_general=dot_2d, name="out")(out)
 
 
 class MlpBlock(nn.Module):
@@ -82,7 +82,7 @@ class MlpBlock(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = {"dtype": self.dtype, "param_dtype": self.param_dtype, "kernel_init": nn.initializers.xavier_uniform(),
-              "bias_init": nn.initializers.normal(1e-6)}
+              "bias_init": nn.initializers.normal(1e-6), "dot_general": dot_2d}
         h = gelu_tanh(nn.Dense(self.mlp_dim, **kw)(x))
         return nn.Dense(x.shape[-1], **kw)(h)
 
@@ -141,4 +141,5 @@ class SigLIP(nn.Module):
                          self.param_dtype)
         x = x + pos.astype(self.dtype)
         x = Transformer(c, self.dtype, self.param_dtype, self.remat_policy, name="Transformer")(x)
-        return nn.Dense(self.out_width, dtype=self.dtype, param_dtype=self.param_dtype, name="head")(x)
+        return nn.Dense(self.out_width, dtype=self.dtype, param_dtype=self.param_dtype, dot_general=dot_2d,
+                        name="head")(x)
