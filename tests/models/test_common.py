@@ -5,7 +5,7 @@ import numpy as np
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from cast_jax.models.common import gelu_tanh
+from cast_jax.models.common import dot_2d, gelu_tanh
 
 _ref = lambda x: nn.gelu(x, approximate=True)
 
@@ -52,3 +52,28 @@ def test_gelu_tanh_gradient_keeps_the_input_dtype_and_works_under_jit_and_remat(
     assert g.dtype == jnp.bfloat16
     ref = jax.grad(lambda x: jnp.sum(_ref(x.astype(jnp.float32))))(x.astype(jnp.float32))
     np.testing.assert_allclose(g.astype(jnp.float32), ref, rtol=1e-2, atol=1e-2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(lead=st.lists(st.integers(1, 4), min_size=0, max_size=3), contract=st.lists(st.integers(1, 4), min_size=1,
+       max_size=2), rest=st.lists(st.integers(1, 4), min_size=0, max_size=2), seed=st.integers(0, 2**16))
+def test_dot_2d_is_dot_general_over_trailing_and_leading_axes(lead, contract, rest, seed):
+    """Each dense layer's product: lhs [*lead, *contract] with rhs [*contract, *rest], as one 2-D matmul."""
+    rng = np.random.default_rng(seed)
+    lhs = rng.normal(size=(*lead, *contract)).astype(np.float32)
+    rhs = rng.normal(size=(*contract, *rest)).astype(np.float32)
+    n = len(contract)
+    dims = ((tuple(range(len(lead), len(lead) + n)), tuple(range(n))), ((), ()))
+    out = dot_2d(jnp.asarray(lhs), jnp.asarray(rhs), dims)
+    assert out.shape == (*lead, *rest)
+    np.testing.assert_allclose(out, np.tensordot(lhs, rhs, axes=n), rtol=1e-5, atol=1e-5)
+
+
+def test_dot_2d_passes_other_products_to_dot_general():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(3, 4, 5)).astype(np.float32), rng.normal(size=(3, 5, 2)).astype(np.float32)
+    batched = (((2,), (1,)), ((0,), (0,)))  # a batch axis
+    np.testing.assert_allclose(dot_2d(a, b, batched), jax.lax.dot_general(a, b, batched), rtol=1e-6)
+    c = rng.normal(size=(4, 6)).astype(np.float32)
+    leading = (((1,), (0,)), ((), ()))  # lhs contracted on a leading axis
+    np.testing.assert_allclose(dot_2d(a, c, leading), jax.lax.dot_general(a, c, leading), rtol=1e-6)
