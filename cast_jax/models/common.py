@@ -51,6 +51,11 @@ def dot_2d(lhs: jax.Array, rhs: jax.Array, dimension_numbers: Any, precision: An
     return out.reshape(*lhs.shape[:lhs.ndim - n], *rhs.shape[n:])
 
 
+def dense(x: jax.Array, w: jax.Array, n: int = 1) -> jax.Array:
+    """x [..., *K] times w [*K, *N], K being w's first `n` axes: [..., *N], as one 2-D matmul (`dot_2d`)."""
+    return dot_2d(x, w, ((tuple(range(x.ndim - n, x.ndim)), tuple(range(n))), ((), ())))
+
+
 def check_remat_policy(name: str) -> None:
     if name not in REMAT_POLICIES:
         raise ValueError(f"unknown remat_policy {name!r}; expected one of {sorted(REMAT_POLICIES)}")

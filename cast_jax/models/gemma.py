@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from cast_jax.models import attention
-from cast_jax.models.common import REMAT_POLICIES, dot_2d, gelu_tanh
+from cast_jax.models.common import REMAT_POLICIES, dense, gelu_tanh
 
 KVCache = tuple[jax.Array, jax.Array]  # (k, v), each [L, B, S, K, H]
 
@@ -78,10 +78,9 @@ class Einsum(nn.Module):
     def __call__(self, x: jax.Array, axes: tuple[int, ...]) -> jax.Array:
         """x [..., *K] times `w` contracted on its `axes` (sizes K): [..., *the other axes of `w`, in order].
 
-        One 2-D matmul (`dot_2d`), on `w` moved so that `axes` lead (a copy of the weight where they do not)."""
+        One 2-D matmul (`dense`), on `w` moved so that `axes` lead (a copy of the weight where they do not)."""
         w = self.param("w", self.init, self.shape, self.param_dtype).astype(self.dtype)
-        w = jnp.moveaxis(w, axes, tuple(range(len(axes))))
-        return dot_2d(x, w, ((tuple(range(x.ndim - len(axes), x.ndim)), tuple(range(len(axes)))), ((), ())))
+        return dense(x, jnp.moveaxis(w, axes, tuple(range(len(axes)))), len(axes))
 
 
 class Attention(nn.Module):
@@ -147,7 +146,6 @@ class FeedForward(nn.Module):
         # Two products, not one over "CDF": with the slot axis ahead of D, XLA's CPU dot needs the [2, D, F]
         # weight transposed and copies it on every call (most of a one-token decoding step's time).
         gating = gating.astype(self.dtype)
-        dense = lambda h, w: dot_2d(h, w, (((h.ndim - 1,), (0,)), ((), ())))
         hidden = gelu_tanh(dense(x, gating[0])) * dense(x, gating[1])
         return dense(hidden, linear.astype(self.dtype))
 
